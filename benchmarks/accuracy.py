@@ -28,7 +28,8 @@ from companion.sources.read import read_log  # noqa: E402
 from sitl import evaluate  # noqa: E402
 
 SCENARIOS = ("calm_turn", "moderate_turn", "two_axis_fixed_heading", "roll_only_fixed_heading",
-             "white_sea", "existing_calibration", "spikes", "compass_yaw", "flat_water_circling")
+             "white_sea", "existing_calibration", "spikes", "compass_yaw", "moderate_compass_yaw",
+             "flat_water_circling")
 ROLLING_STEPS_S = (5, 10, 15, 20, 30, 45, 60, 90, 120, 180, 240, 300, 450, 600)
 
 

@@ -2,7 +2,9 @@
 
 Prints each table and writes benchmarks/results.md with the machine description:
 simulator speed, log reading (ours vs pymavlink), replay of a one-hour 50 Hz tlog (wall time,
-peak memory), accuracy per scenario and seconds of rolling, live CPU and latency.
+peak memory), accuracy per scenario and seconds of rolling, live CPU and latency, and the load
+of hours of 50 Hz traffic on the live collector (1 simulated hour; ``BENCH_LOAD_HOURS=8`` for
+the full eight, about half an hour).
 """
 
 from __future__ import annotations
@@ -107,15 +109,25 @@ def main() -> int:
     if (ROOT / "benchmarks" / "bench_readers.py").exists():
         steps.insert(1, ("Log reading", readers))
     from accuracy import main as accuracy
+    from localfield import main as localfield
     from live import main as live
 
     steps += [("Accuracy against the simulator's truth", accuracy),
+              ("Local field against the chart", localfield),
               ("Live companion: CPU and latency", live)]
+
+    def load() -> list[str]:  # its own process: the memory measured is the collector's alone
+        hours = os.environ.get("BENCH_LOAD_HOURS", "1")  # benchmarks/load.py alone: 8 h
+        out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "load.py"), "--hours",
+                              hours], capture_output=True, text=True, check=True, cwd=ROOT).stdout
+        return out.strip().splitlines()
+
+    steps.append(("Load: hours of 50 Hz traffic through the live collector", load))
     for title, fn in steps:
         print(f"\n## {title}\n", flush=True)
         rows = fn()
         sections.append((title, list(rows) if rows else []))
-        if fn is not accuracy and fn is not live and rows:
+        if fn not in (accuracy, localfield, live) and rows:
             print("\n".join(rows), flush=True)
     text = "# Benchmark results\n\nWritten by `make bench` (benchmarks/run.py).\n"
     for title, rows in sections:

@@ -82,7 +82,19 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
                         "yaw, else a gyrocompass, else the yaw-free solve (default auto)")
     g.add_argument("--lag-s", type=float, metavar="S",
                    help="magnetometer lag behind the attitude (default: estimated)")
-    g.add_argument("--field-model", choices=("wmm", "wmmhr"), default="wmm")
+    g.add_argument("--field-model", choices=("wmm", "wmmhr"), default="wmm",
+                   help="chart of the Earth field: WMM2025, or its high-resolution WMMHR2025 "
+                        "(slower per call, cached per position cell) (default wmm)")
+    g.add_argument("--local-field", choices=("auto", "chart"), default="auto",
+                   help="auto: estimate the local field's declination and inclination against "
+                        "the chart with a trusted true-heading reference; chart: trust the chart "
+                        "(default auto)")
+    g.add_argument("--known-scale", action="store_true",
+                   help="the magnetometer's overall gain with the ship's iron is as the current "
+                        "calibration says: lets the field's intensity anomaly be estimated too")
+    g.add_argument("--reference-error-deg", type=_positive, default=0.1,
+                   help="σ of the true-heading reference per sample, for the measured "
+                        "declination's error (default 0.1)")
     g.add_argument("--position", type=_position, metavar="LAT,LON",
                    help="position to use when the log has no GPS fix")
     g.add_argument("--date", type=_date, metavar="YYYY-MM-DD",
@@ -94,7 +106,9 @@ def settings_from(args: argparse.Namespace) -> Settings:
                     vertical_error_deg=args.vertical_error_deg,
                     max_dropped_rotation_deg=args.max_dropped_rotation_deg,
                     field_model=args.field_model, position=args.position,
-                    decimal_year=args.date, reference=args.reference, lag_s=args.lag_s)
+                    decimal_year=args.date, reference=args.reference, lag_s=args.lag_s,
+                    local_field=args.local_field, known_scale=args.known_scale,
+                    reference_heading_error_deg=args.reference_error_deg)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -114,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="tcp:HOST:PORT, udpin:0.0.0.0:14550, udpout:HOST:PORT, /dev/ttyUSB0,57600")
     run.add_argument("--source-system", type=int, default=1)
     run.add_argument("--source-component", type=int, default=191)
+    from companion.link.signing import add_signing_argument
+
+    add_signing_argument(run)
     run.add_argument("--rate-hz", type=_positive, default=20.0,
                      help="magnetometer and attitude stream rate to request (default 20)")
     run.add_argument("--solve-period-s", type=_positive, default=5.0)
@@ -195,7 +212,7 @@ def run_replay(cfg: ReplayConfig) -> int:
         step(f"calibrating {sum(len(m.t_s) for m in data.mags)} magnetometer samples")
         cal = calibrate(data, cfg.settings, gyrocompass=gyro)
         step("writing reports")
-        paths = report.write_reports(cal, cfg.out_dir, str(cfg.log_path))
+        paths = report.write_reports(cal, cfg.out_dir, str(cfg.log_path), in_children=True)
     if not cfg.quiet:
         print(report.summary(cal, paths))
     return EXIT_OK if cal.status == "ok" else EXIT_INSUFFICIENT
@@ -205,9 +222,11 @@ def run_config_from(args: argparse.Namespace):
     import os
 
     from companion.link.endpoint import parse_endpoint
+    from companion.link.signing import signing_key_from
     from companion.service import RunConfig
 
     parse_endpoint(args.connect)  # a bad URL is a usage error now, not a retry loop later
+    signing_key = signing_key_from(args.signing_key)  # --signing-key or COMPANION_SIGNING_KEY
     return RunConfig(
         endpoint=args.connect, settings=settings_from(args), source_system=args.source_system,
         source_component=args.source_component, rate_hz=args.rate_hz,
@@ -218,7 +237,7 @@ def run_config_from(args: argparse.Namespace):
         mqtt_username=args.mqtt_username,
         mqtt_password=args.mqtt_password or os.environ.get("COMPANION_MQTT_PASSWORD"),
         state_dir=args.state_dir, backup_dir=args.backup_dir, max_run_s=args.duration,
-        panel=sys.stdout.isatty())
+        panel=sys.stdout.isatty(), signing_key=signing_key)
 
 
 def run_live(cfg) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 import functools
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ from pygeomag import GeoMag
 CELL_DEG = 0.02
 YEAR_STEP = 1e-3  # cache step of the date: about 9 hours
 MODELS = ("wmm", "wmmhr")
+_CALL = threading.Lock()  # a GeoMag keeps its working arrays on itself: one call at a time
 
 
 class GeomagError(ValueError):
@@ -75,8 +77,9 @@ def _cell(model: str, lat_cell: int, lon_cell: int, alt_hm: int, year_key: int) 
     lat, lon = lat_cell * CELL_DEG, lon_cell * CELL_DEG
     year = year_key * YEAR_STEP
     try:
-        r = _geomag(model).calculate(glat=lat, glon=lon, alt=alt_hm / 10.0, time=year)
-        u = r.calculate_uncertainty()
+        with _CALL:
+            r = _geomag(model).calculate(glat=lat, glon=lon, alt=alt_hm / 10.0, time=year)
+            u = r.calculate_uncertainty()
     except (ValueError, ArithmeticError) as exc:  # pygeomag raises ValueError outside its span
         raise GeomagError(f"{model} has no field at {lat:.3f}, {lon:.3f}, {year:.2f}: {exc}") from exc
     return EarthField(model, lat, lon, alt_hm * 100.0, year, r.x, r.y, r.z, u.d, u.i, u.f)
@@ -101,17 +104,31 @@ def field_ned_mG(
     """Model field (N, 3) NED in mG at N positions; one model call per distinct cell."""
     lat, lon, alt, year = np.broadcast_arrays(*(np.atleast_1d(np.asarray(a, float))
                                                 for a in (lat_deg, lon_deg, alt_m, decimal_year)))
-    # one integer key per cell (1-D unique is fast; row-wise unique of a (N, 4) array is not)
+    # one integer key per cell (1-D unique is fast; row-wise unique of a (N, 4) array is not):
+    # mixed radix over each cell index's span within this log, which is small
     cells = [np.round(lat / CELL_DEG), np.round(lon / CELL_DEG), np.round(alt / 100.0),
              np.round(year / YEAR_STEP)]
     key = np.zeros(len(lat), dtype=np.int64)
     for c in cells:
-        _, inv = np.unique(c, return_inverse=True)
-        key = key * (int(inv.max()) + 1) + inv.reshape(-1)
-        _, key = np.unique(key, return_inverse=True)  # keep it small: no overflow
+        lo = np.nanmin(c) if len(c) else 0.0
+        c = (c - lo).astype(np.int64)
+        key = key * (int(c.max(initial=0)) + 1) + c
     uniq, first, inverse = np.unique(key, return_index=True, return_inverse=True)
     values = np.array([earth_field(lat[i], lon[i], alt[i], year[i], model).ned_mG for i in first])
     return values[inverse.reshape(-1)]
+
+
+def apply_anomaly(field_ned_mG: ArrayLike, declination_deg: float = 0.0,
+                  inclination_deg: float = 0.0, intensity_pct: float = 0.0) -> NDArray[np.float64]:
+    """Field (N, 3) NED mG with its declination and inclination shifted by these angles and its
+    intensity scaled by (1 + intensity_pct/100): the local field where the chart is off."""
+    b = np.atleast_2d(np.asarray(field_ned_mG, dtype=float))
+    h = np.hypot(b[:, 0], b[:, 1])
+    dec = np.arctan2(b[:, 1], b[:, 0]) + np.radians(declination_deg)
+    inc = np.arctan2(b[:, 2], h) + np.radians(inclination_deg)
+    f = np.linalg.norm(b, axis=1) * (1.0 + intensity_pct / 100.0)
+    return np.stack([f * np.cos(inc) * np.cos(dec), f * np.cos(inc) * np.sin(dec),
+                     f * np.sin(inc)], axis=1)
 
 
 def decimal_year(unix_time_s: float) -> float:

@@ -25,7 +25,7 @@ from typing import Any, Callable
 import numpy as np
 
 from companion import ardupilot, frames, geomag
-from companion.estimation.lag import LagEstimate, estimate_lag
+from companion.estimation.lag import LagEstimate, estimate_lag, estimate_lag_vertical
 from companion.pipeline import (LAG_MIN_S, Calibration, Reference, Settings, calibrate_samples,
                                 choose_reference, gps_yaw_track)
 from companion.samples import SampleReservoir, YawTrack, align
@@ -76,9 +76,14 @@ class Heading:
     boot_time_s: float
     heading_mag_deg: float
     heading_true_deg: float
-    declination_deg: float
+    declination_deg: float  # the chart's plus the local anomaly estimated, where there is one
     predicted_error_deg: float  # NaN until calibrated (then the vehicle's own correction)
     calibrated: bool
+    true_error_deg: float = math.nan  # predicted, 1σ: the magnetic one and the declination's
+    total_mG: float = math.nan  # measured field, heading-errors paper (1)-(2)
+    horizontal_mG: float = math.nan
+    vertical_mG: float = math.nan
+    inclination_deg: float = math.nan
 
 
 def message_time_s(msg: Any) -> float | None:
@@ -223,10 +228,15 @@ class Collector:
         r = self._result(s.index)
         if r is None or self.settings.lag_s is not None or len(s) < 20:
             return
-        earth_body = frames.earth_to_body(s.field_ned_mG, s.roll_rad, s.pitch_rad, s.yaw_rad)
+        local = r.anomaly.apply(s.field_ned_mG)  # the field the model was fitted against
         fitted_in = self._correction(s.index, self.calibration.current_params).orientation
         raw = s.raw_mG @ self._orientation(s.index) @ fitted_in.T  # into the model's frame
-        est = estimate_lag(s.t_s, s.boot, earth_body, raw, r.fit.model)
+        if self.calibration.reference.measured:
+            earth_body = frames.earth_to_body(local, s.roll_rad, s.pitch_rad, s.yaw_rad)
+            est = estimate_lag(s.t_s, s.boot, earth_body, raw, r.fit.model)
+        else:  # no trusted yaw: by the vertical alone (pipeline.lag_of)
+            est = estimate_lag_vertical(s.t_s, s.boot, s.roll_rad, s.pitch_rad, raw, r.fit.model,
+                                        local[:, 2])
         if np.isfinite(est.sigma_s) and est.sigma_s > 0:
             self._lag_sum[0] += est.lag_s / est.sigma_s ** 2
             self._lag_sum[1] += 1.0 / est.sigma_s ** 2
@@ -325,12 +335,18 @@ class Collector:
             fitted_in = self._correction(index, self.calibration.current_params).orientation
             body = r.fit.model.correct(current.undo(ardupilot.dequantise(field)) @ fitted_in.T)
             predicted = r.observability.predicted_heading_error_deg
+            decl = self._declination_deg + r.anomaly.declination_deg  # the local field's
+            decl_sigma = r.declination_sigma_deg
         else:
             body, predicted = field, math.nan
+            decl, decl_sigma = self._declination_deg, math.nan
         mag_deg = float(np.degrees(frames.heading(body, roll, pitch))[0])
-        decl = self._declination_deg
         true_deg = float(frames.wrap_360(mag_deg + decl)) if math.isfinite(decl) else math.nan
-        return [Heading(index, t, mag_deg, true_deg, decl, predicted, r is not None)]
+        lvl = frames.level(body, roll, pitch)[0]
+        horizontal, vertical = float(np.hypot(lvl[0], lvl[1])), float(lvl[2])
+        return [Heading(index, t, mag_deg, true_deg, decl, predicted, r is not None,
+                        float(np.hypot(predicted, decl_sigma)), float(np.linalg.norm(body)),
+                        horizontal, vertical, math.degrees(math.atan2(vertical, horizontal)))]
 
     def _result(self, index: int):
         if self.calibration is None or self.calibration.status != "ok":

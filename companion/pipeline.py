@@ -6,21 +6,28 @@ their source; :func:`calibrate` runs it on every compass of a log. Pure: no file
 
 from __future__ import annotations
 
+import concurrent.futures
+import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion import ardupilot, frames, geomag, model
+from companion import ardupilot, frames, geomag, model, quality
 from companion.estimation.fit import OBSERVED_RATIO, PoissonFit, Prior, fit_poisson
 from companion.estimation.observability import (ErrorBudget, Observability, error_budget,
                                                 observability)
-from companion.estimation.lag import LagEstimate, estimate_lag
-from companion.estimation.yawfree import fit_yaw_free
+from companion.estimation.lag import LagEstimate, estimate_lag, estimate_lag_vertical
+from companion.estimation.localfield import (ANOMALY_TERMS, FieldAnomaly, MeasuredField, combine,
+                                             estimable_anomalies, fit_joint, measured_field)
+from companion.estimation.yawfree import fit_yaw_free, fit_yaw_free_joint
 from companion.samples import CompassSamples, ParamTimeline, YawTrack, align, with_lag
 from companion.sources import LogData, LogError, MagStream
 
 Array = NDArray[np.float64]
+T, U = TypeVar("T"), TypeVar("U")
 TRUSTED_YAW_SOURCES = {2: "GPS", 3: "GPS with compass fallback", 6: "ExternalNav", 8: "GSF"}
 
 
@@ -40,9 +47,13 @@ class Settings:
     lag_s: float | None = None  # magnetometer behind attitude; None: estimate it
     prior_sigma_F: float = 0.05  # how far the ship's field may be from the current calibration
     prior_sigma_M_mG: float = 1000.0  # hard iron: anything; soft iron: small
+    local_field: str = "auto"  # one of LOCAL_FIELD: estimate the chart's error, or trust it
+    known_scale: bool = False  # the magnetometer's gain is trusted: the intensity is estimable
+    reference_heading_error_deg: float = 0.1  # σ of the true-heading reference, per sample
 
 
 REFERENCES = ("auto", "attitude", "gps-yaw", "gyrocompass", "none")
+LOCAL_FIELD = ("auto", "chart")
 GPS_YAW_MIN_FRACTION = 0.5  # of the GPS fixes carrying a dual-antenna yaw, to use it
 
 
@@ -75,7 +86,11 @@ class CompassResult:
     heading_vehicle_deg: Array  # (N,) as the vehicle corrects it now
     heading_compensated_deg: Array  # (N,) with this calibration
     reference_heading_deg: Array  # (N,) true heading of the reference
-    declination_deg: Array  # (N,)
+    declination_deg: Array  # (N,) local: the chart's plus the estimated anomaly
+    anomaly: FieldAnomaly  # local field minus chart, as estimated with this compass
+    measured: MeasuredField  # heading-errors paper (1)-(3) of the compensated samples
+    declination_sigma_deg: float  # of the declination used for true heading
+    true_heading_error_deg: float  # predicted, 1σ: the magnetic one and the declination's
     heading_rms_before_deg: float
     heading_rms_after_deg: float
     status: str  # "ok" or "insufficient"
@@ -94,6 +109,11 @@ class Calibration:
     params_source: str  # "log" or "defaults"
     current_params: dict[str, float]
     warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def anomaly(self) -> FieldAnomaly:
+        """The local field against the chart, from every compass's estimate."""
+        return combine([r.anomaly for r in self.compasses])
 
 
 def choose_reference(requested: str, params: dict[str, float], *, gps_yaw: bool,
@@ -150,7 +170,8 @@ class CompassFit:
     fit: PoissonFit
     observability: Observability
     budget: ErrorBudget
-    field_ned_mG: Array  # (3,) mean model field over the samples
+    field_ned_mG: Array  # (3,) mean local field over the samples
+    anomaly: FieldAnomaly
 
     @property
     def rotation_cost_deg(self) -> float:
@@ -160,14 +181,26 @@ class CompassFit:
 
 
 def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
-                current: dict[str, float]) -> CompassFit:
+                current: dict[str, float], chart: geomag.EarthField | None = None) -> CompassFit:
     """Fit one compass's aligned samples and judge the motion: by batch least squares against
-    the reference heading (vessel paper (6)-(8)), or yaw-free when there is none; what the
-    motion cannot show stays at the current calibration (a loose prior)."""
+    the reference heading (vessel paper (6)-(8)), jointly with the local field's error against
+    the chart where the reference allows, or yaw-free when there is none; what the motion
+    cannot show stays at the current calibration (a loose prior). ``chart``: the field model
+    here, whose own uncertainty an anomaly estimate must beat."""
     roll, pitch, yaw = s.roll_rad, s.pitch_rad, s.yaw_rad
     prior = Prior.loose(ardupilot.CompassCorrection.from_params(s.index, current).implied_model(),
                         settings.prior_sigma_F, settings.prior_sigma_M_mG)
     earth_body = frames.earth_to_body(s.field_ned_mG, roll, pitch, yaw)  # T_i (eq. 4-5)
+    if settings.local_field == "chart":
+        estimate, why = (), tuple((n, "the chart is trusted (--local-field chart)")
+                                  for n in ANOMALY_TERMS)
+    else:
+        estimate, why = estimable_anomalies(reference.measured, reference.circular,
+                                            settings.known_scale)
+    anomaly = FieldAnomaly(not_estimated=why)
+    chart_sigma = None if chart is None else np.array([
+        np.radians(chart.declination_sigma_deg), np.radians(chart.inclination_sigma_deg),
+        chart.intensity_sigma_nT / chart.total_nT])
     if reference.yaw_source == "none":
         # started from the fit against the vehicle's own yaw: circular, but near (a sphere
         # through a short arc of headings is not)
@@ -175,29 +208,50 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
             if np.all(np.isfinite(yaw)) else None
 
         def solve(p: Prior) -> PoissonFit:
-            return fit_yaw_free(s.raw_mG, roll, pitch, s.field_ned_mG, start=start, prior=p)
-    else:
+            nonlocal anomaly
+            joint = fit_yaw_free_joint(s.raw_mG, roll, pitch, s.field_ned_mG, start=start,
+                                       prior=p, estimate=estimate, chart_sigma=chart_sigma,
+                                       known_scale=settings.known_scale, not_estimated=why)
+            anomaly = joint.anomaly
+            return joint.fit
+    elif not estimate:
         def solve(p: Prior) -> PoissonFit:
             return fit_poisson(earth_body, s.raw_mG, prior=p)
+    else:  # the Poisson model with the local field's error against the chart (joint fit)
+        def solve(p: Prior) -> PoissonFit:
+            nonlocal anomaly
+            joint = fit_joint(s.raw_mG, roll, pitch, yaw, s.field_ned_mG, prior=p,
+                              known_scale=settings.known_scale, estimate=estimate,
+                              chart_sigma=chart_sigma, not_estimated=why)
+            anomaly = joint.anomaly
+            return joint.fit
     fit = solve(prior)
     # partial observability: what the data barely see is held at the current calibration,
     # not left to drift with the noise (flat water: c, f, k against P, Q, R)
     unseen = [t for t, seen in fit.estimated(OBSERVED_RATIO).items() if not seen]
     if unseen:  # the uncertainty stays the loose fit's: a kept term is only as good as before
+        first = anomaly
         fit = replace(solve(prior.pinning(unseen)), covariance=fit.covariance, prior=prior,
                       kept=tuple(unseen))
+        anomaly = replace(anomaly, **{f"{n}_sigma_{u}": getattr(first, f"{n}_sigma_{u}")
+                                      for n, u in zip(ANOMALY_TERMS, ("deg", "deg", "pct"))
+                                      if n in anomaly.estimated})
+    if anomaly.estimated:  # from here on the samples carry the local field
+        s = replace(s, field_ned_mG=anomaly.apply(s.field_ned_mG))
     mean_field = np.mean(s.field_ned_mG, axis=0)
     h_mG = float(np.hypot(mean_field[0], mean_field[1]))
     incl = float(np.degrees(np.arctan2(mean_field[2], h_mG)))
     obs = observability(fit, mean_field, yaw, roll, pitch, settings.max_predicted_error_deg)
     sigma_k = float(np.mean(fit.sigma_mG[:2]))
     budget = error_budget(sigma_k, h_mG, incl, settings.vertical_error_deg)
-    return CompassFit(s, fit, obs, budget, mean_field)
+    return CompassFit(s, fit, obs, budget, mean_field, anomaly)
 
 
 def realise(cf: CompassFit, current: dict[str, float], settings: Settings,
-            measured: bool = True) -> CompassResult:
-    """ArduPilot parameters, deviation coefficients, card and headings of a fitted compass."""
+            measured: bool = True, chart_declination_sigma_deg: float = float("nan")
+            ) -> CompassResult:
+    """ArduPilot parameters, deviation coefficients, card, headings and measured field of a
+    fitted compass; ``chart_declination_sigma_deg``: the field model's own (WMM error model)."""
     s, fit, field_ned = cf.samples, cf.fit, cf.field_ned_mG
     h_mG, z_mG = float(np.hypot(field_ned[0], field_ned[1])), float(field_ned[2])
     roll, pitch = s.roll_rad, s.pitch_rad
@@ -231,20 +285,29 @@ def realise(cf: CompassFit, current: dict[str, float], settings: Settings,
         model.binned_deviation(ref_mag[used], dev_before[used]),
         model.binned_deviation(ref_mag[used], dev_after[used]))
     ok = cf.observability.predicted_heading_error_deg <= settings.max_predicted_error_deg
+    mfield = measured_field(fit.model.correct(s.raw_mG), roll, pitch,
+                           s.yaw_rad if measured else None, sigma_k_mG=cf.budget.sigma_k_mG,
+                           sigma_B_deg=settings.vertical_error_deg,
+                           sigma_reference_deg=settings.reference_heading_error_deg)
+    decl_sigma = cf.anomaly.declination_sigma_deg if "declination" in cf.anomaly.estimated \
+        else chart_declination_sigma_deg
+    true_error = float(np.hypot(cf.observability.predicted_heading_error_deg, decl_sigma))
     return CompassResult(s, fit, cf.observability, cf.budget, solution, coef, card,
                          frames.wrap_360(hdg_raw), frames.wrap_360(hdg_vehicle),
-                         frames.wrap_360(hdg_comp), ref, decl, _rms(dev_before[used]),
+                         frames.wrap_360(hdg_comp), ref, decl, cf.anomaly, mfield,
+                         float(decl_sigma), true_error, _rms(dev_before[used]),
                          _rms(dev_after[used]), "ok" if ok else "insufficient")
 
 
 def realise_all(fits: list[CompassFit], current: dict[str, float], settings: Settings,
-                measured: bool = True) -> list[CompassResult]:
+                measured: bool = True, chart_declination_sigma_deg: float = float("nan")
+                ) -> list[CompassResult]:
     """Parameters for every compass; ArduPilot has two custom rotations, so the compasses whose
     soft-iron rotation costs most heading get them first."""
     planned = dict(current)
     results = {}
     for cf in sorted(fits, key=lambda f: -f.rotation_cost_deg):
-        r = realise(cf, planned, settings, measured)
+        r = realise(cf, planned, settings, measured, chart_declination_sigma_deg)
         planned.update(r.solution.params)
         results[cf.samples.index] = r
     return [results[cf.samples.index] for cf in fits]
@@ -270,31 +333,49 @@ def calibrate_samples(samples: list[CompassSamples], params: dict[str, float],
     if reference.circular:
         warnings.append("CIRCULAR REFERENCE: " + reference.reason + "; the fit learns the "
                         "compass's own error and its accuracy figures cannot be trusted")
-    results = realise_all([fit_compass(s, settings, reference, params) for s in samples],
-                          params, settings, reference.measured)
+    mid = len(samples[0]) // 2
+    ef = geomag.earth_field(float(samples[0].lat_deg[mid]), float(samples[0].lon_deg[mid]), 0.0,
+                            decimal_year, settings.field_model)
+    results = realise_all(per_compass(lambda s: fit_compass(s, settings, reference, params, ef),
+                                      samples),
+                          params, settings, reference.measured, ef.declination_sigma_deg)
     for r in results:
         warnings.extend(r.solution.warnings)
-    first = results[0].samples
-    mid = len(first) // 2
-    ef = geomag.earth_field(float(first.lat_deg[mid]), float(first.lon_deg[mid]), 0.0,
-                            decimal_year, settings.field_model)
+        bad_input = quality.describe(r.index, r.samples.quality)
+        if bad_input:
+            warnings.append(bad_input)
     status = "ok" if all(r.status == "ok" for r in results) else "insufficient"
     return Calibration(status, ef, reference, tuple(results),
                        "log" if has_compass_params else "defaults", params, tuple(warnings))
+
+
+def per_compass(fn: Callable[[T], U], items: list[T]) -> list[U]:
+    """``fn`` over the compasses, in threads: numpy lets go of the GIL in its heavy loops, so
+    two compasses take little more than one on two cores."""
+    if len(items) < 2:
+        return [fn(x) for x in items]
+    with concurrent.futures.ThreadPoolExecutor(min(len(items), os.cpu_count() or 1)) as pool:
+        return list(pool.map(fn, items))
 
 
 LAG_MIN_S = 0.0005  # smaller steps are left alone
 LAG_SAMPLES = 50_000  # the lag is estimated on at most this many samples
 
 
-def lag_of(s: CompassSamples) -> LagEstimate:
-    """Lag of a compass behind the attitude, from a fit against the attitude as it is (even a
-    circular yaw: the lag shows in the rolling, which is fast, not in the slow heading)."""
+def lag_of(s: CompassSamples, vertical_only: bool = False) -> LagEstimate:
+    """Lag of a compass behind the attitude, from a fit against the attitude as it is, by the
+    whole field — or, with ``vertical_only`` (no trusted yaw: the EKF's pull on the yaw moves
+    with the rolling), from a yaw-free fit by the vertical alone."""
     k = max(1, len(s) // LAG_SAMPLES)  # thinned evenly: central differences still see the roll
     t, boot = s.t_s[::k], s.boot[::k]
     earth_body = frames.earth_to_body(s.field_ned_mG[::k], s.roll_rad[::k], s.pitch_rad[::k],
                                       s.yaw_rad[::k])
     fit = fit_poisson(earth_body, s.raw_mG[::k])
+    if vertical_only:  # the circular fit is a start, not a model: its F learnt the yaw's pull
+        free = fit_yaw_free(s.raw_mG[::k], s.roll_rad[::k], s.pitch_rad[::k], s.field_ned_mG[::k],
+                            start=fit.model)
+        return estimate_lag_vertical(t, boot, s.roll_rad[::k], s.pitch_rad[::k], s.raw_mG[::k],
+                                     free.model, s.field_ned_mG[::k, 2], free.weights)
     return estimate_lag(t, boot, earth_body, s.raw_mG[::k], fit.model, fit.weights)
 
 
@@ -311,11 +392,18 @@ def calibrate(log: LogData, settings: Settings = Settings(),
               gyrocompass: YawTrack | None = None) -> Calibration:
     """Calibrate every compass of a log (or the one chosen). ``gyrocompass``: a true-heading
     track on the log's boot clock (from an NMEA file recorded beside it)."""
-    mags = [m for m in log.mags if settings.compass in (None, m.index)]
+    found = {m.index: len(m.t_s) for m in log.mags}
+    stray = quality.stray_compasses(found)
+    mags = [m for m in log.mags if settings.compass in (None, m.index) and m.index not in stray]
     if not mags:
         have = ", ".join(str(m.index) for m in log.mags) or "none"
         raise LogError(f"{log.path}: no compass {settings.compass} in the log (compasses: {have})")
     params = ParamTimeline.from_log(log).final
+    missing = {m.index: lost for m in mags
+               if (lost := quality.missing_compass_params(m.index, params))}
+    mags = [m for m in mags if m.index not in missing]
+    if not mags:
+        raise LogError(f"{log.path}: {quality.describe_missing(missing)}")
     gps = gps_yaw_track(log)
     reference = choose_reference(settings.reference, params, gps_yaw=gps is not None,
                                  gyrocompass=gyrocompass is not None)
@@ -326,21 +414,23 @@ def calibrate(log: LogData, settings: Settings = Settings(),
                      decimal_year=settings.decimal_year, field_model=settings.field_model,
                      yaw_track=track, lag_s=lag_s)
 
-    samples = []
-    for mag in mags:
+    def lagged(mag: MagStream) -> CompassSamples:
         if settings.lag_s is not None:
-            samples.append(replace(aligned(mag, settings.lag_s), lag=LagEstimate(
-                settings.lag_s, 0.0, 0)))
-            continue
+            return replace(aligned(mag, settings.lag_s), lag=LagEstimate(settings.lag_s, 0.0, 0))
         s0 = aligned(mag, 0.0)
         s, lag = s0, LagEstimate(0.0, 0.0, 0)
         for _ in range(4):  # the estimate is a linearisation: a few passes settle it
-            step = lag_of(s)
+            step = lag_of(s, vertical_only=not reference.measured)
             if abs(step.lag_s) < max(2.0 * step.sigma_s, LAG_MIN_S):
                 break
             lag = LagEstimate(lag.lag_s + step.lag_s, step.sigma_s, step.samples)
             s = with_lag(log, s0, lag.lag_s, settings.max_gap_s, track)
-        samples.append(replace(s, lag=lag))
+        return replace(s, lag=lag)
+
+    samples = per_compass(lagged, mags)
     year = settings.decimal_year if settings.decimal_year is not None else geomag.decimal_year(
         float(np.median(samples[0].t_s)) + log.unix_offset_s)
-    return calibrate_samples(samples, params, settings, year, reference)
+    cal = calibrate_samples(samples, params, settings, year, reference)
+    said = ([quality.describe_stray(found, stray)] if stray else []) + (
+        [quality.describe_missing(missing)] if missing else [])
+    return replace(cal, warnings=(*said, *cal.warnings)) if said else cal

@@ -37,7 +37,7 @@ import re
 import signal
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -46,6 +46,7 @@ from companion.link.endpoint import Endpoint, EndpointError, parse_endpoint
 from companion.link.errors import LinkError, LinkTimeout
 from companion.link.mavlink import MavlinkLink, mavlink
 from companion.link.params import ParamClient, SetResult, normalise_names, same_f32
+from companion.link.signing import add_signing_argument, signing_key_from
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +85,7 @@ class PushConfig:
     source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
     timeouts: PushTimeouts = PushTimeouts()
     force: bool = False
+    signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing (secret)
 
 
 @dataclass(frozen=True)
@@ -577,6 +579,7 @@ def add_push_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="seconds to wait for the vehicle's heartbeat (default 10)")
     p.add_argument("--force", action="store_true",
                    help="push a calibration whose status is not ok")
+    add_signing_argument(p)
     return p
 
 
@@ -587,7 +590,8 @@ def config_from_args(args: argparse.Namespace) -> PushConfig:
         dry_run=bool(args.dry_run), reboot=bool(args.reboot),
         backup_dir=Path(args.backup_dir) if args.backup_dir else path.parent,
         source_system=args.source_system, source_component=args.source_component,
-        timeouts=PushTimeouts(heartbeat_s=args.timeout), force=bool(getattr(args, "force", False)))
+        timeouts=PushTimeouts(heartbeat_s=args.timeout), force=bool(getattr(args, "force", False)),
+        signing_key=signing_key_from(getattr(args, "signing_key", None)))
 
 
 async def run(config: PushConfig, params: Mapping[str, float]) -> PushReport:
@@ -613,7 +617,8 @@ async def run(config: PushConfig, params: Mapping[str, float]) -> PushReport:
             pass
     try:
         async with MavlinkLink(config.endpoint, source_system=config.source_system,
-                               source_component=config.source_component) as link:
+                               source_component=config.source_component,
+                               signing_key=config.signing_key) as link:
             await link.wait_vehicle(config.timeouts.heartbeat_s)
             return await push(link, params, backup_dir=config.backup_dir,
                               dry_run=config.dry_run, reboot=config.reboot,

@@ -3,7 +3,9 @@
 For every magnetometer sample: the reference attitude interpolated on the boot clock (yaw
 unwrapped; samples inside gaps of the attitude stream are rejected and counted), the position,
 the World Magnetic Model field there, and the raw field recovered by undoing the COMPASS_*
-correction that was in effect when the vehicle published it.
+correction that was in effect when the vehicle published it. Bad input (NaN, saturated or
+frozen fields, attitude jumps, time going backwards, reboots, damaged GPS fixes) is found by
+:mod:`companion.quality`, left out and counted (``rejected``, ``quality``).
 
 Parameters in a log arrive as PARAM_VALUE / PARM events. A parameter's first logged value is
 taken as its value from the start of the log (a GCS fetches parameters after the streams start);
@@ -22,7 +24,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion import ardupilot, geomag
+from companion import ardupilot, geomag, quality
+from companion.quality import SampleQuality
 from companion.sources import AttitudeStream, GpsStream, LogData, LogError, MagStream
 
 Array = NDArray[np.float64]
@@ -59,6 +62,7 @@ class CompassSamples:
     field_ned_mG: Array  # (N, 3) World Magnetic Model
     rejected: dict[str, int] = field(default_factory=dict)
     lag: Any = None  # estimation.lag.LagEstimate the attitude was aligned with, if estimated
+    quality: SampleQuality = field(default_factory=SampleQuality)  # bad input found, by kind
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -90,22 +94,56 @@ def interpolate(t_src: Array, boot_src: NDArray[np.int64], values: Array, t: Arr
     return out, ok
 
 
+def crosses(t_src: Array, boot_src: NDArray[np.int64], breaks: NDArray[np.bool_], t: Array,
+            boot: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Whether each time ``t`` falls in a step of the source (from row m to the next row of
+    its boot) that ``breaks`` (M,) marks."""
+    out = np.zeros(len(t), dtype=bool)
+    for b in np.unique(boot):
+        src = np.flatnonzero(boot_src == b)
+        dst = boot == b
+        if len(src) < 2:
+            continue
+        hi = np.clip(np.searchsorted(t_src[src], t[dst], side="right"), 1, len(src) - 1)
+        out[dst] = breaks[src][hi - 1]
+    return out
+
+
 def attitude_at(att: AttitudeStream, t: Array, boot: NDArray[np.int64], max_gap_s: float,
-                lag_s: float = 0.0) -> tuple[Array, NDArray[np.bool_]]:
-    """(roll, pitch, yaw unwrapped) (N, 3) rad at the mag times minus ``lag_s``, validity."""
-    yaw = np.empty_like(att.yaw_rad)
-    for b in np.unique(att.boot):
-        m = att.boot == b
-        yaw[m] = np.unwrap(att.yaw_rad[m])
-    vals = np.stack([att.roll_rad, att.pitch_rad, yaw], axis=1)
-    return interpolate(att.t_s, att.boot, vals, t - lag_s, boot, max_gap_s)
+                lag_s: float = 0.0, aq: quality.AttitudeQuality | None = None
+                ) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
+    """(roll, pitch, yaw unwrapped) (N, 3) rad at the mag times minus ``lag_s``, validity,
+    and which fell across an attitude jump (not valid either). Rows that
+    :func:`quality.attitude_quality` rejects (non-finite, out of time order) are left out."""
+    if aq is None:
+        aq = quality.attitude_quality(att.t_s, att.boot, att.roll_rad, att.pitch_rad, att.yaw_rad)
+    k = aq.keep
+    t_src, boot_src = att.t_s[k], att.boot[k]
+    yaw = att.yaw_rad[k].copy()
+    for b in np.unique(boot_src):
+        m = boot_src == b
+        yaw[m] = np.unwrap(yaw[m])
+    vals = np.stack([att.roll_rad[k], att.pitch_rad[k], yaw], axis=1)
+    out, ok = interpolate(t_src, boot_src, vals, t - lag_s, boot, max_gap_s)
+    jumped = ok & crosses(t_src, boot_src, aq.jump_after[k], t - lag_s, boot)
+    return out, ok & ~jumped, jumped
+
+
+def gps_fixes(gps: GpsStream) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """3D fixes of the stream, and which of them :func:`quality.position_glitches` rejects."""
+    fix = (gps.fix_type >= 3) & np.isfinite(gps.lat_deg) & np.isfinite(gps.lon_deg)
+    fix &= ~((gps.lat_deg == 0) & (gps.lon_deg == 0))
+    glitch = np.zeros(len(fix), dtype=bool)
+    glitch[fix] = quality.position_glitches(gps.boot[fix], gps.lat_deg[fix], gps.lon_deg[fix],
+                                            gps.alt_m[fix])
+    return fix, glitch
 
 
 def position_at(gps: GpsStream, t: Array, boot: NDArray[np.int64],
                 fallback: tuple[float, float] | None) -> Array:
     """(lat, lon, alt) (N, 3) at the mag times from 3D fixes; held at the ends of the stream."""
-    fix = (gps.fix_type >= 3) & np.isfinite(gps.lat_deg) & np.isfinite(gps.lon_deg)
-    fix &= ~((gps.lat_deg == 0) & (gps.lon_deg == 0))
+    fix, glitch = gps_fixes(gps)
+    fix &= ~glitch
     if not fix.any():
         if fallback is None:
             raise LogError("no GPS fix in the log: give the position with --position LAT,LON")
@@ -167,24 +205,26 @@ def undo_correction(mag: MagStream, timeline: ParamTimeline) -> Array:
 def with_lag(log: LogData, s: CompassSamples, lag_s: float, max_gap_s: float,
              yaw_track: "YawTrack | None" = None) -> CompassSamples:
     """The same samples with the attitude (and reference yaw) taken ``lag_s`` earlier; samples
-    that then fall into an attitude gap are dropped and counted."""
-    att, ok = attitude_at(log.attitude, s.t_s, s.boot, max_gap_s, lag_s)
+    that then fall into an attitude gap or across an attitude jump are dropped and counted."""
+    att, ok, jumped = attitude_at(log.attitude, s.t_s, s.boot, max_gap_s, lag_s)
     if yaw_track is not None:
         ref, ref_ok = _track_at(yaw_track, s.t_s - lag_s, s.boot)
         att[:, 2], ok = ref[:, 0], ok & ref_ok
     out = replace(s, roll_rad=att[:, 0], pitch_rad=att[:, 1], yaw_rad=att[:, 2])
     out = _take(out, ok)
     return replace(out, rejected={**s.rejected, "attitude_gap": s.rejected.get(
-        "attitude_gap", 0) + int(np.count_nonzero(~ok))})
+        "attitude_gap", 0) + int(np.count_nonzero(~ok & ~jumped)), "attitude_jump":
+        s.rejected.get("attitude_jump", 0) + int(np.count_nonzero(jumped))})
 
 
 def _track_at(track: "YawTrack", t: Array, boot: NDArray[np.int64]
               ) -> tuple[Array, NDArray[np.bool_]]:
-    yaw = np.empty_like(track.yaw_rad)
-    for b in np.unique(track.boot):
-        m = track.boot == b
-        yaw[m] = np.unwrap(track.yaw_rad[m])
-    return interpolate(track.t_s, track.boot, yaw[:, None], t, boot, track.max_gap_s)
+    k = np.isfinite(track.yaw_rad) & quality.in_time_order(track.t_s, track.boot)
+    t_src, boot_src, yaw = track.t_s[k], track.boot[k], track.yaw_rad[k].copy()
+    for b in np.unique(boot_src):
+        m = boot_src == b
+        yaw[m] = np.unwrap(yaw[m])
+    return interpolate(t_src, boot_src, yaw[:, None], t, boot, track.max_gap_s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -204,16 +244,22 @@ def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
           yaw_track: YawTrack | None = None) -> CompassSamples:
     """Aligned, corrected-for-the-vehicle samples of one compass of a log; the yaw comes from
     ``yaw_track`` when one is given (roll and pitch always from the attitude)."""
-    finite = np.all(np.isfinite(mag.field_mG), axis=1)
-    att, ok = attitude_at(log.attitude, mag.t_s, mag.boot, max_gap_s, lag_s)
-    rejected = {"non_finite": int(np.count_nonzero(~finite)),
-                "attitude_gap": int(np.count_nonzero(finite & ~ok))}
+    a = log.attitude
+    aq = quality.attitude_quality(a.t_s, a.boot, a.roll_rad, a.pitch_rad, a.yaw_rad)
+    mq = quality.mag_quality(mag.t_s, mag.boot, mag.field_mG, aq, a.t_s, a.boot)
+    if not mq.keep.any():
+        raise LogError(f"compass {mag.index}: no usable magnetometer sample ("
+                       f"{quality.describe_mag(mq.quality)})")
+    usable = mq.keep  # finite, in time order, not saturated, frozen or just after a reboot
+    att, ok, jumped = attitude_at(a, mag.t_s, mag.boot, max_gap_s, lag_s, aq)
+    rejected = {**mq.rejected, "attitude_jump": int(np.count_nonzero(usable & jumped)),
+                "attitude_gap": int(np.count_nonzero(usable & ~ok & ~jumped))}
     if yaw_track is not None:
         ref, ref_ok = _track_at(yaw_track, mag.t_s - lag_s, mag.boot)
         att[:, 2] = ref[:, 0]
-        rejected["reference_gap"] = int(np.count_nonzero(finite & ok & ~ref_ok))
+        rejected["reference_gap"] = int(np.count_nonzero(usable & ok & ~ref_ok))
         ok = ok & ref_ok
-    keep = finite & ok
+    keep = usable & ok
     if not keep.any():
         raise LogError(f"compass {mag.index}: no magnetometer sample has attitude around it")
     t, boot = mag.t_s[keep], mag.boot[keep]
@@ -228,7 +274,8 @@ def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
     field_ned = geomag.field_ned_mG(pos[:, 0], pos[:, 1], pos[:, 2], decimal_year, field_model)
     return CompassSamples(mag.index, mag.message, t, boot, mag.field_mG[keep], raw,
                           att[keep, 0], att[keep, 1], att[keep, 2], pos[:, 0], pos[:, 1],
-                          field_ned, rejected)
+                          field_ned, rejected, quality=replace(
+                              mq.quality, position_glitches=int(gps_fixes(log.gps)[1].sum())))
 
 
 # --- live: a bounded, well-spread store of aligned samples ------------------------------------
@@ -249,8 +296,8 @@ _ROWS = ("t_s", "boot", "published_mG", "raw_mG", "roll_rad", "pitch_rad", "yaw_
 
 def _concat(a: CompassSamples, b: CompassSamples) -> CompassSamples:
     rej = {k: a.rejected.get(k, 0) + b.rejected.get(k, 0) for k in {*a.rejected, *b.rejected}}
-    return replace(a, rejected=rej, **{n: np.concatenate([getattr(a, n), getattr(b, n)])
-                                       for n in _ROWS})
+    return replace(a, rejected=rej, quality=a.quality + b.quality,
+                   **{n: np.concatenate([getattr(a, n), getattr(b, n)]) for n in _ROWS})
 
 
 def _take(s: CompassSamples, keep: NDArray[np.bool_]) -> CompassSamples:

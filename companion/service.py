@@ -6,7 +6,8 @@ optionally a verified parameter push with rollback (companion.push).
 
 NAMED_VALUE_FLOAT names (≤ 10 characters), per compass N (1..3), degrees, sent at ``nvf_hz``:
 ``HDG_MAGn`` compensated magnetic heading, ``HDG_TRUEn`` true heading (+ declination),
-``HDG_ERRn`` predicted heading error (1σ; NaN until calibrated).
+``HDG_ERRn`` predicted heading error (1σ; NaN until calibrated), ``HDG_TERRn`` that of the true
+heading (with the declination's: the estimated local one, else the field model's own).
 """
 
 from __future__ import annotations
@@ -38,9 +39,11 @@ NEEDED_PARAMS = (
     [f"{p}{s}" for n in (1, 2, 3) for k, p in ardupilot.names(n).items() if k in ("ofs", "dia", "odi")
      for s in "XYZ"]
     + [ardupilot.names(n)[k] for n in (1, 2, 3) for k in ("scale", "orient", "external", "dev_id")]
-    + ["CUST_ROT_ENABLE"] + [f"CUST_ROT{k}_{a}" for k in (1, 2) for a in ("ROLL", "PITCH", "YAW")]
-    + ["COMPASS_OFFS_MAX", "COMPASS_MOTCT", "COMPASS_DEC", "EK3_SRC1_YAW", "AHRS_ORIENTATION",
+    + ["CUST_ROT_ENABLE", "COMPASS_OFFS_MAX", "COMPASS_MOTCT", "COMPASS_DEC", "EK3_SRC1_YAW", "AHRS_ORIENTATION",
        "AHRS_EKF_TYPE"])
+# ArduPilot hides these while CUST_ROT_ENABLE is 0: asked for only when it is not (else the
+# read would wait its whole timeout for names that do not answer)
+CUSTOM_ROTATION_PARAMS = [f"CUST_ROT{k}_{a}" for k in (1, 2) for a in ("ROLL", "PITCH", "YAW")]
 STREAMS = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE")
 MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING = 5, 4
 
@@ -62,7 +65,7 @@ class RunConfig:
     gyrocompass: str | None = None  # udp:HOST:PORT or /dev/ttyX,BAUD of HDT/THS
     mqtt: str | None = None
     mqtt_username: str | None = None
-    mqtt_password: str | None = None
+    mqtt_password: str | None = field(default=None, repr=False)  # a secret: never printed
     state_dir: Path | None = None
     backup_dir: Path = Path("backups")
     nvf_hz: float = 5.0
@@ -70,6 +73,8 @@ class RunConfig:
     stop_after: tuple[State, ...] = ()  # stop once one of these states is reached (demo, tests)
     max_run_s: float | None = None
     panel: bool = False
+    # MAVLink 2 signing key (SHA-256 of the passphrase): never shown, logged or written
+    signing_key: bytes | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -107,6 +112,11 @@ def save_state(state_dir: Path, collector: Collector) -> None:
 
         os.fsync(fh.fileno())
     tmp.replace(state_dir / "samples.npz")
+    dir_fd = os.open(state_dir, os.O_RDONLY)  # and the rename itself, against a power cut
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
 
 
 def load_state(state_dir: Path, collector: Collector) -> int:
@@ -120,8 +130,11 @@ def load_state(state_dir: Path, collector: Collector) -> int:
             for index in (1, 2, 3):
                 if f"c{index}_t_s" not in z:
                     continue
-                s = CompassSamples(index, str(z[f"c{index}_message"]),
-                                   **{name: z[f"c{index}_{name}"] for name in _ARRAYS})
+                arrays = {name: z[f"c{index}_{name}"] for name in _ARRAYS}
+                if len({len(a) for a in arrays.values()}) != 1 or not all(
+                        np.all(np.isfinite(a)) for a in arrays.values()):
+                    raise ValueError(f"compass {index}: arrays of unequal length or not finite")
+                s = CompassSamples(index, str(z[f"c{index}_message"]), **arrays)
                 res = SampleReservoir(collector.reservoirs.get(index, SampleReservoir()).capacity)
                 res.add(s, np.eye(3))
                 collector.reservoirs[index] = res
@@ -187,6 +200,8 @@ class Service:
     async def refresh_params(self) -> None:
         assert self.collector is not None
         got = await self.params.read(NEEDED_PARAMS, timeout_s=5.0)
+        if got.get("CUST_ROT_ENABLE", 0.0) > 0:
+            got.update(await self.params.read(CUSTOM_ROTATION_PARAMS, timeout_s=5.0))
         self.collector.set_params(got)
 
     async def consume(self) -> None:
@@ -205,7 +220,8 @@ class Service:
             boot_ms = int(h.boot_time_s * 1000) & 0xFFFFFFFF
             for name, value in ((f"HDG_MAG{h.index}", h.heading_mag_deg),
                                 (f"HDG_TRUE{h.index}", h.heading_true_deg),
-                                (f"HDG_ERR{h.index}", h.predicted_error_deg)):
+                                (f"HDG_ERR{h.index}", h.predicted_error_deg),
+                                (f"HDG_TERR{h.index}", h.true_error_deg)):
                 with contextlib.suppress(Exception):
                     self.link.send_nowait(self.link.mav.named_value_float_encode(
                         boot_ms, name.encode(), float(value)))
@@ -221,7 +237,11 @@ class Service:
             self.mqtt.heading({"time": time.time(), "boot_time_s": h.boot_time_s, "compasses": [
                 {"index": x.index, "heading_mag_deg": x.heading_mag_deg,
                  "heading_true_deg": x.heading_true_deg,
-                 "predicted_error_deg": x.predicted_error_deg, "calibrated": x.calibrated}
+                 "predicted_error_deg": x.predicted_error_deg,
+                 "true_error_deg": x.true_error_deg, "declination_deg": x.declination_deg,
+                 "field_total_mG": x.total_mG, "field_horizontal_mG": x.horizontal_mG,
+                 "field_vertical_mG": x.vertical_mG, "inclination_deg": x.inclination_deg,
+                 "calibrated": x.calibrated}
                 for x in self._headings.values()]})
 
     async def solve_loop(self) -> None:
@@ -327,7 +347,8 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None) -> RunResult:
     stop = stop or asyncio.Event()
     async with contextlib.AsyncExitStack() as stack:
         link = await stack.enter_async_context(MavlinkLink(
-            cfg.endpoint, source_system=cfg.source_system, source_component=cfg.source_component))
+            cfg.endpoint, source_system=cfg.source_system, source_component=cfg.source_component,
+            signing_key=cfg.signing_key))
         svc = Service(cfg, link)
         if cfg.nmea:
             from companion.outputs.nmea import NmeaOutput

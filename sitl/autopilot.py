@@ -23,7 +23,13 @@ Behaviour copied from ArduPilot (GCS_Common, GCS_Param, GCS_MAVLink_Parameters, 
 - EKF yaw: with ``yaw_source = "compass"`` (EK3_SRC1_YAW 1) the yaw is pulled towards the
   tilt-compensated heading of the primary compass plus COMPASS_DEC by a first-order filter
   (``ekf_yaw_tau_s``), so it carries the compass deviation; with ``"true"`` (EK3_SRC1_YAW 2)
-  it is the true heading plus noise.
+  it is the true heading plus noise;
+- signing (GCS_Signing.cpp), with ``signing_key``: every packet sent is signed (link id 0); a
+  frame received unsigned, wrongly signed or replayed is ignored, except RADIO_STATUS and RADIO
+  (``accept_unsigned_callback``: a SiK radio cannot sign); counted in ``signing_rejected``.
+  ArduPilot also accepts anything on channel 0 (USB; SERIAL0 = tcp:5760 in its SITL): not
+  copied, every client here must sign. The timestamp starts at the simulated clock; the driver
+  raises it to its clock (:meth:`Simulator.update_signing_timestamp`, ArduPilot's at GPS lock).
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from companion import frames, geomag
 from companion.ardupilot import CompassCorrection, ParamError
 from companion.ardupilot import names as compass_param_names
+from companion.link.signing import SigningParser, new_signing, raise_timestamp
 from sitl import sensors
 from sitl.scenario import Scenario
 from sitl.ship import ShipModel, body_rates, integrate_track
@@ -51,6 +58,15 @@ from sitl.ship import ShipModel, body_rates, integrate_track
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 MAV = mavlink2
+
+# what ArduPilot accepts unsigned once signing is set up (GCS_Signing.cpp accept_list)
+ACCEPT_UNSIGNED = frozenset({MAV.MAVLINK_MSG_ID_RADIO_STATUS, MAV.MAVLINK_MSG_ID_RADIO})
+
+
+def accept_unsigned(mav: Any, msg_id: int) -> bool:
+    """ArduPilot's ``accept_unsigned_callback`` (minus its channel-0 exemption)."""
+    return msg_id in ACCEPT_UNSIGNED
+
 
 # --- parameters ------------------------------------------------------------------------------
 
@@ -243,7 +259,8 @@ class Simulator:
     TRACK_HISTORY_S = 120.0
 
     def __init__(self, scenario: Scenario, seed: int = 0,
-                 stream_rates_hz: Mapping[int, float] | None = None) -> None:
+                 stream_rates_hz: Mapping[int, float] | None = None,
+                 signing_key: bytes | None = None) -> None:
         self.scenario = scenario
         self.seed = seed
         ship_rng, self._mag_rng, self._att_rng, self._ekf_rng, self._gps_rng = (
@@ -257,6 +274,11 @@ class Simulator:
         self._start_us = round(scenario.start_unix_s * 1e6)
         self._t_us = self._start_us
         self._mav = MAV.MAVLink(None, srcSystem=1, srcComponent=1)
+        self._signing = None if signing_key is None else new_signing(
+            signing_key, allow_unsigned=accept_unsigned, unix_s=self._t_us / 1e6)
+        if self._signing is not None:
+            self._mav.signing = self._signing
+        self.signing_rejected = 0  # frames ignored for a missing or wrong signature
         self._track_t = np.array([0.0])
         self._track_lat = np.array([scenario.ship.lat_deg])
         self._track_lon = np.array([scenario.ship.lon_deg])
@@ -305,6 +327,23 @@ class Simulator:
     @property
     def sysid(self) -> int:
         return self._mav.srcSystem
+
+    @property
+    def signing(self) -> bool:
+        """Signing is set up: what is sent is signed, unsigned commands are ignored."""
+        return self._signing is not None
+
+    def new_parser(self) -> Any:
+        """A parser for one ground station's bytes (``robust_parsing``), checking signatures
+        against the vehicle's key: what it rejects comes out as BAD_DATA, which
+        :meth:`receive` counts and ignores."""
+        return SigningParser(self._signing)
+
+    def update_signing_timestamp(self, unix_s: float) -> None:
+        """Raise the signing timestamp to this UNIX time (GCS_MAVLINK::update_signing_timestamp);
+        nothing without signing."""
+        if self._signing is not None:
+            raise_timestamp(self._signing, unix_s)
 
     def message_interval_us(self, name: str) -> int:
         """Current interval of a telemetry message, 0 when it is not sent."""
@@ -677,7 +716,11 @@ class Simulator:
 
     def receive(self, msg: Any) -> None:
         """Handle one decoded MAVLink message from a ground station."""
-        if self._down_until_us is not None or msg.get_type() == "BAD_DATA":
+        if msg.get_type() == "BAD_DATA":
+            if getattr(msg, "reason", "") == "Invalid signature":
+                self.signing_rejected += 1
+            return
+        if self._down_until_us is not None:
             return  # a rebooting vehicle hears nothing
         target = getattr(msg, "target_system", 0)
         if target not in (0, self.sysid):

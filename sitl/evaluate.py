@@ -59,6 +59,15 @@ def heading_error_deg(read: Callable[[Array], Array], field_ned_mG: Array, *, n:
     return np.degrees(frames.wrap_pi(err))
 
 
+def true_heading_error_deg(read: Callable[[Array], Array], truth: Mapping[str, Any],
+                           declination_deg: float, **kw: Any) -> Array:
+    """True heading error (deg) of ``read`` when its magnetic heading is turned true with
+    ``declination_deg``: the magnetic error against the local field plus the declination's."""
+    local = local_field_ned_mG(truth)
+    decl_err = declination_deg - np.degrees(np.arctan2(local[1], local[0]))
+    return heading_error_deg(read, local, **kw) + float(frames.wrap_180(decl_err))
+
+
 def attitude_bias_deg(truth: Mapping[str, Any]) -> tuple[float, float]:
     err = truth.get("attitude_error", {})
     return float(err.get("roll_bias_deg", 0.0)), float(err.get("pitch_bias_deg", 0.0))

@@ -142,6 +142,28 @@ class CompassConfig:
 
 
 @dataclass(frozen=True)
+class FaultConfig:
+    """Faults of the live link (:mod:`sitl.faults`); none by default. Not the vessel's clock:
+    delays and disconnect times are wall-clock, counted from the server's start."""
+
+    drop: float = field(default=0.0, metadata=_range(0.0, 1.0))  # probability a packet is lost
+    duplicate: float = field(default=0.0, metadata=_range(0.0, 1.0))  # ... is sent twice
+    reorder: float = field(default=0.0, metadata=_range(0.0, 1.0))  # ... is held back
+    reorder_max: int = field(default=3, metadata=_range(1, 1000))  # by up to this many packets
+    delay_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # fixed, every packet
+    jitter_ms: float = field(default=0.0, metadata=_range(0.0, 60000.0))  # + uniform 0..jitter
+    disconnect_every_s: float = field(default=0.0, metadata=_range(0.0))  # 0: never
+    disconnect_for_s: float = field(default=1.0, metadata=_range(gt=0.0))
+    disconnect_at_s: tuple[float, ...] = field(default=(), metadata=_range(0.0, shape=(-1,)))
+    incoming: bool = False  # drop/duplicate/reorder/delay what the vehicle hears as well
+
+    @property
+    def active(self) -> bool:
+        return any((self.drop, self.duplicate, self.reorder, self.delay_ms, self.jitter_ms,
+                    self.disconnect_every_s, self.disconnect_at_s))
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str = ""
@@ -161,6 +183,7 @@ class Scenario:
     gps: GpsConfig = GpsConfig()
     compasses: tuple[CompassConfig, ...] = field(default=(), metadata=_range(toml="compass"))
     params: dict[str, float] = field(default_factory=dict)  # initial vehicle parameters
+    faults: FaultConfig = FaultConfig()  # of the live link; the tlog writer ignores them
 
 
 # --- loading ---------------------------------------------------------------------------------
@@ -204,6 +227,13 @@ def scenario_from_dict(table: Mapping[str, Any], source: str = "<dict>") -> Scen
     scenario: Scenario = _build(Scenario, table, "", source)
     _check(scenario, source)
     return scenario
+
+
+def faults_from_dict(table: Mapping[str, Any], source: str = "<dict>") -> FaultConfig:
+    """Build and validate a ``[faults]`` table alone (the CLI's fault options)."""
+    faults: FaultConfig = _build(FaultConfig, table, "faults.", source)
+    _check_faults(faults, source)
+    return faults
 
 
 def _build(cls: Any, table: Any, where: str, source: str) -> Any:
@@ -268,16 +298,21 @@ def _convert(tp: Any, value: Any, key: str, source: str, meta: Mapping[str, Any]
         if not isinstance(value, list):
             raise ScenarioError(source, key, "expected an array of tables ([[...]])")
         return tuple(_build(args[0], v, f"{key}[{i}].", source) for i, v in enumerate(value))
-    if origin is tuple:  # numeric arrays with a fixed shape
+    if origin is tuple:  # numeric arrays with a fixed shape (-1: any length)
         shape = meta["shape"]
         arr = value
         try:
             a = np.array(arr, dtype=float) if _all_numbers(arr) else None
         except ValueError:
             a = None
-        if a is None or a.shape != shape or not np.all(np.isfinite(a)):
-            dims = "x".join(str(s) for s in shape)
-            raise ScenarioError(source, key, f"expected a {dims} array of numbers, got {value!r}")
+        if a is None or a.ndim != len(shape) or not np.all(np.isfinite(a)) \
+                or any(want not in (-1, got) for want, got in zip(shape, a.shape)):
+            dims = "x".join("N" if s == -1 else str(s) for s in shape)
+            what = "an array" if shape == (-1,) else f"a {dims} array"
+            raise ScenarioError(source, key, f"expected {what} of numbers, got {value!r}")
+        if meta.keys() & {"min", "max", "gt"}:
+            for i, x in enumerate(a.flat):
+                _number(float(x), f"{key}[{i}]", source, meta)
         if len(shape) == 1:
             return tuple(float(x) for x in a)
         return tuple(tuple(float(x) for x in row) for row in a)
@@ -316,8 +351,15 @@ def _check(s: Scenario, source: str) -> None:
     for name in s.params:
         if name not in PARAM_DEFS:
             raise ScenarioError(source, f"params.{name}", "unknown parameter")
+    _check_faults(s.faults, source)
     if "EK3_SRC1_YAW" in s.params:
         want = 1 if s.yaw_source == "compass" else 2
         if int(s.params["EK3_SRC1_YAW"]) != want:
             raise ScenarioError(source, "params.EK3_SRC1_YAW",
                                 f"must be {want} for yaw_source = {s.yaw_source!r}")
+
+
+def _check_faults(f: FaultConfig, source: str) -> None:
+    if 0 < f.disconnect_every_s <= f.disconnect_for_s:
+        raise ScenarioError(source, "faults.disconnect_for_s",
+                            f"must be shorter than disconnect_every_s ({f.disconnect_every_s:g})")

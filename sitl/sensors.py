@@ -32,13 +32,8 @@ MESSAGES = {1: "RAW_IMU", 2: "SCALED_IMU2", 3: "SCALED_IMU3"}  # compass index -
 
 def apply_anomaly(field_ned_mG: ArrayLike, anomaly: AnomalyConfig) -> Array:
     """Field (N, 3) NED mG with declination and inclination shifted and intensity scaled."""
-    b = np.atleast_2d(np.asarray(field_ned_mG, dtype=float))
-    h = np.hypot(b[:, 0], b[:, 1])
-    dec = np.arctan2(b[:, 1], b[:, 0]) + np.radians(anomaly.declination_deg)
-    inc = np.arctan2(b[:, 2], h) + np.radians(anomaly.inclination_deg)
-    f = np.linalg.norm(b, axis=1) * (1.0 + anomaly.intensity_pct / 100.0)
-    return np.stack([f * np.cos(inc) * np.cos(dec), f * np.cos(inc) * np.sin(dec),
-                     f * np.sin(inc)], axis=1)
+    return geomag.apply_anomaly(field_ned_mG, anomaly.declination_deg, anomaly.inclination_deg,
+                                anomaly.intensity_pct)
 
 
 def local_field_ned_mG(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: float,

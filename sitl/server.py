@@ -5,7 +5,8 @@
   packet preceded by its UNIX time in µs as a big-endian uint64), plus the truth as JSON.
 - :class:`SimServer` paces the simulated clock to the wall clock × speedup and serves it on a
   TCP port (several clients at once, each gets every packet) or sends it to a UDP address and
-  accepts commands coming back (``udpout:``), like ``ardurover`` SITL.
+  accepts commands coming back (``udpout:``), like ``ardurover`` SITL; with link faults
+  (:mod:`sitl.faults`: the scenario's ``[faults]`` or ``faults=``) between it and its peers.
 - :class:`BackgroundServer` runs a SimServer on its own event loop in a thread (tests, demos).
 """
 
@@ -16,17 +17,17 @@ import json
 import logging
 import struct
 import threading
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Self, TypeVar
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
 from companion.ardupilot import atomic_write_text
 from sitl.autopilot import TELEMETRY, Outgoing, Simulator
-from sitl.scenario import Scenario, load_scenario
+from sitl.faults import LinkFaults
+from sitl.scenario import FaultConfig, Scenario, load_scenario
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -134,8 +135,7 @@ def generate_tlog(scenario: Scenario | str | Path, path: str | Path, duration_s:
 class _UdpOut(asyncio.DatagramProtocol):
     def __init__(self, server: SimServer) -> None:
         self._server = server
-        self._mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
-        self._mav.robust_parsing = True
+        self._mav = server.sim.new_parser()  # checks signatures when the vehicle signs
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         self._server._handle(self._mav.parse_buffer(data))
@@ -148,10 +148,14 @@ class SimServer:
     """Serve a simulator live: ``async with SimServer(sim, endpoint=...) as s: await s.run()``."""
 
     def __init__(self, sim: Simulator, *, endpoint: Endpoint, speedup: float = 1.0,
-                 tlog: str | Path | None = None) -> None:
+                 tlog: str | Path | None = None, faults: FaultConfig | None = None) -> None:
         if speedup <= 0:
             raise ValueError("speedup must be positive")
         self.sim, self.endpoint, self.speedup = sim, endpoint, float(speedup)
+        fc = sim.scenario.faults if faults is None else faults
+        self.faults = LinkFaults(fc, seed=sim.seed) if fc.active else None
+        self._down = False  # an outage of the faults is on
+        self._clock0_s = 0.0  # loop time the faults' clock counts from
         self.port = endpoint.port
         self._tlog_path = tlog
         self._tlog: TlogWriter | None = None
@@ -162,6 +166,8 @@ class SimServer:
 
     async def __aenter__(self) -> Self:
         loop = asyncio.get_running_loop()
+        self._clock0_s = loop.time()
+        self.sim.update_signing_timestamp(time.time())
         if self.endpoint.kind == "tcp":
             self._tcp = await asyncio.start_server(self._client, self.endpoint.host,
                                                    self.endpoint.port)
@@ -200,6 +206,9 @@ class SimServer:
         loop = asyncio.get_running_loop()
         wall0, sim0 = loop.time(), self.sim.elapsed_s
         while not stop.is_set():
+            if self.faults is not None:
+                await self._tick_faults()
+            self.sim.update_signing_timestamp(time.time())  # signing follows the wall clock
             target = sim0 + (loop.time() - wall0) * self.speedup
             if duration_s is not None:
                 target = min(target, duration_s)
@@ -219,8 +228,10 @@ class SimServer:
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername")
         log.info("client %s connected", peer)
-        mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
-        mav.robust_parsing = True
+        mav = self.sim.new_parser()  # checks signatures when the vehicle signs
+        if self._down:  # came in before the listener closed
+            writer.close()
+            return
         self._writers.add(writer)
         try:
             while data := await reader.read(65536):
@@ -230,9 +241,15 @@ class SimServer:
         finally:
             self._writers.discard(writer)
             writer.close()
+            if self.faults is not None:
+                self.faults.forget(writer)
             log.info("client %s gone", peer)
 
     def _handle(self, messages: list[Any] | None) -> None:
+        if self.faults is not None:
+            if self._down:
+                return  # the link is down: nothing is heard
+            messages = self.faults.hear(messages or (), self._now_s())
         for msg in messages or ():
             self.sim.receive(msg)
         self._broadcast(self.sim.advance(0.0))  # answer now, not at the next tick
@@ -242,6 +259,9 @@ class SimServer:
             return
         if self._tlog is not None:
             self._tlog.write(packets)
+        if self.faults is not None:
+            self._send_faulty([p for _, p in packets])
+            return
         if self._udp is not None:
             for _, p in packets:
                 self._udp.sendto(p)
@@ -254,6 +274,73 @@ class SimServer:
             else:
                 w.write(data)
 
+    # --- link faults (sitl.faults): the sockets side ---------------------------------------
+
+    def _now_s(self) -> float:
+        return asyncio.get_running_loop().time() - self._clock0_s
+
+    def disconnect(self, for_s: float) -> None:
+        """Take the link down from now for ``for_s`` wall seconds (TCP clients closed and new
+        ones refused; UDP silent and deaf), at the next tick."""
+        if self.faults is None:
+            self.faults = LinkFaults(FaultConfig(), seed=self.sim.seed)
+        self.faults.outages.add(self._now_s(), for_s)
+
+    def _send_faulty(self, packets: list[bytes]) -> None:
+        assert self.faults is not None
+        if self._down:
+            return  # what the vehicle sends during an outage is lost
+        now = self._now_s()
+        if self._udp is not None:
+            for p in self.faults.send("udp", packets, now):
+                self._udp.sendto(p)
+        for w in list(self._writers):
+            self._write(w, self.faults.send(w, packets, now))
+
+    def _write(self, w: asyncio.StreamWriter, packets: list[bytes]) -> None:
+        if not packets:
+            return
+        if w.is_closing():
+            self._writers.discard(w)
+        elif w.transport.get_write_buffer_size() > MAX_CLIENT_BUFFER:
+            self.dropped += len(packets)
+        else:
+            w.write(b"".join(packets))
+
+    async def _tick_faults(self) -> None:
+        """Outages begin and end; delayed and held-back packets go out."""
+        f, now = self.faults, self._now_s()
+        assert f is not None
+        if f.down(now) != self._down:
+            self._down = not self._down
+            log.info("link %s (fault injection)", "down" if self._down else "up")
+            if self._down:
+                if self._tcp is not None:
+                    self._tcp.close()  # refuse new connections
+                for w in list(self._writers):
+                    w.close()
+                    f.forget(w)
+                f.forget("udp")
+            elif self.endpoint.kind == "tcp":
+                try:
+                    self._tcp = await asyncio.start_server(self._client, self.endpoint.host,
+                                                           self.port)
+                except OSError as exc:
+                    log.warning("cannot listen again on port %d: %s", self.port, exc)
+                    self._down = True  # try again at the next tick
+        if self._down:
+            return
+        if self._udp is not None:
+            for p in f.due("udp", now):
+                self._udp.sendto(p)
+        for w in list(self._writers):
+            self._write(w, f.due(w, now))
+        heard = f.heard(now)
+        for msg in heard:
+            self.sim.receive(msg)
+        if heard:
+            self._broadcast(self.sim.advance(0.0))
+
 
 class BackgroundServer:
     """A :class:`SimServer` on its own event loop in a daemon thread.
@@ -265,8 +352,9 @@ class BackgroundServer:
 
     def __init__(self, sim: Simulator, *, listen: str | None = "tcp:127.0.0.1:0",
                  connect: str | None = None, speedup: float = 1.0,
-                 tlog: str | Path | None = None) -> None:
-        self.sim = sim
+                 tlog: str | Path | None = None, faults: FaultConfig | None = None) -> None:
+        self.sim, self.faults = sim, faults
+        self.server: SimServer | None = None  # while it runs; touch it only through call()
         self.endpoint = parse_endpoint(connect) if connect else parse_endpoint(listen or "")
         self.speedup, self.tlog = speedup, tlog
         self.port = self.endpoint.port
@@ -286,8 +374,8 @@ class BackgroundServer:
     async def _serve(self) -> None:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         async with SimServer(self.sim, endpoint=self.endpoint, speedup=self.speedup,
-                             tlog=self.tlog) as server:
-            self.port = server.port
+                             tlog=self.tlog, faults=self.faults) as server:
+            self.port, self.server = server.port, server
             self._ready.set()
             await server.run(stop=self._stop)
 

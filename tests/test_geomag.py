@@ -41,3 +41,20 @@ def test_bad_position_is_an_error(lat, lon):
 def test_decimal_year():
     assert geomag.decimal_year(1767225600.0) == pytest.approx(2026.0)  # 2026-01-01T00:00Z
     assert geomag.decimal_year(1767225600.0 + 365 * 86400 / 2) == pytest.approx(2026.5)
+
+
+def test_concurrent_calls_from_threads_agree_with_sequential_ones():
+    """pygeomag keeps its working arrays on the GeoMag object: the compasses are fitted in
+    threads, so the calls must not interleave (they did: a corrupted field, det(I+F) < 0)."""
+    import concurrent.futures
+
+    from companion import geomag
+
+    geomag._cell.cache_clear()
+    lats = np.linspace(-60.0, 60.0, 40)
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda lat: geomag.earth_field(lat, 10.0, 0.0, 2026.5, "wmmhr").ned_mG,
+                            lats))
+    geomag._cell.cache_clear()
+    want = [geomag.earth_field(lat, 10.0, 0.0, 2026.5, "wmmhr").ned_mG for lat in lats]
+    np.testing.assert_allclose(np.array(got), np.array(want), rtol=0, atol=1e-9)

@@ -257,8 +257,9 @@ def test_sigterm_stops_cleanly(tmp_path):
 
 
 def test_compass_derived_yaw_goes_yaw_free_and_pushes(tmp_path):
-    """EK3_SRC1_YAW = 1: the EKF yaw carries the deviation; the companion solves yaw-free on
-    its own, and what it pushes removes the deviation (checked against the truth)."""
+    """EK3_SRC1_YAW = 1 in a moderate sea: the EKF yaw carries the deviation; the companion
+    solves yaw-free on its own (its lag by the vertical alone), and what it pushes after one
+    turn removes the deviation to the issue's 0.1° (checked against the truth)."""
     async def body(url):
         return await service.run(service.RunConfig(
             endpoint=url, push=True, reboot=True, push_limit_deg=0.05, solve_period_s=1.0,
@@ -266,14 +267,12 @@ def test_compass_derived_yaw_goes_yaw_free_and_pushes(tmp_path):
             backup_dir=tmp_path / "b", max_run_s=120.0,
             stop_after=(State.VERIFIED, State.ROLLED_BACK)))
 
-    sim, result = asyncio.run(with_sim("compass_yaw", body))
+    sim, result = asyncio.run(with_sim("moderate_compass_yaw", body))
     cal = result.calibration
     assert cal.reference.yaw_source == "none" and not cal.reference.circular
     assert result.state == State.VERIFIED
-    # live, one turn of a mild sea (±4°): 0.10–0.18° measured; the issue's 0.1° is reached by
-    # the replay of the whole log (0.02–0.03°) but not yet live — see the issue note
     for index, rms in after_rms(sim, sim.params.snapshot(), cal).items():
-        assert rms <= 0.25, (index, rms)
+        assert rms <= 0.1, (index, rms)
 
 
 def test_live_gyrocompass_is_the_reference_when_the_ekf_yaw_is_the_compass(tmp_path):

@@ -326,3 +326,11 @@ def test_the_callers_exception_comes_out_unwrapped(broker):
     with pytest.raises(KeyError, match="mine"):
         asyncio.run(main())
     assert asyncio.run(retained(broker))[topic("status")][0] == {"state": "offline"}
+
+
+def test_the_mqtt_password_is_not_in_the_run_configs_repr():
+    from companion.service import RunConfig
+
+    cfg = RunConfig(endpoint="tcp:127.0.0.1:5760", mqtt_password="hunter2-secret")
+    assert cfg.mqtt_password == "hunter2-secret"
+    assert "hunter2-secret" not in repr(cfg) and "hunter2-secret" not in str(cfg)

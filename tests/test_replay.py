@@ -287,6 +287,26 @@ def test_an_80_ms_lag_is_estimated_and_costs_nothing(tmp_path):
         assert results["ignored"][1][index] > results["estimated"][1][index] + 0.01
 
 
+def test_a_lag_under_a_compass_derived_yaw_is_estimated_by_the_vertical(tmp_path):
+    """EK3_SRC1_YAW = 1: the EKF's pull on the yaw moves with the rolling, and a lag fitted
+    against it came out 0.1 s where there was none; by the vertical alone it is right."""
+    import dataclasses
+
+    base = sitl.load_scenario("moderate_compass_yaw")
+    for lag_s, seed in ((0.0, 3), (0.08, 4)):
+        tlog = tmp_path / f"lag{lag_s}.tlog"
+        truth = sitl.generate_tlog(dataclasses.replace(base, lag_s=lag_s), tlog, base.duration_s,
+                                   seed=seed)
+        out = tmp_path / f"out{lag_s}"
+        assert cli.main(["replay", str(tlog), "--out", str(out), "-q"]) == 0
+        cal = json.loads((out / "calibration.json").read_text())
+        assert cal["reference"]["yaw_source"] == "none"
+        for c in cal["compasses"]:
+            assert c["fit"]["lag_s"] == pytest.approx(lag_s, abs=0.005), (lag_s, c["fit"])
+        for index, rms in after_rms(truth, out).items():
+            assert rms <= 0.05, (lag_s, index, rms)
+
+
 def test_gyrocompass_file_beside_the_log(runs, tmp_path):
     """A compass-derived EKF yaw, and a gyrocompass recorded beside the log (HDT lines with
     UNIX times, as the bridge's logger writes them): the reference is the gyrocompass."""
@@ -323,3 +343,17 @@ def test_flat_water_circling_recovers_the_hard_iron_and_keeps_the_rest(runs):
     assert {"c", "f"} <= set(c["observability"]["kept_terms"])
     assert {"a", "b", "d", "e", "P", "Q"} <= set(c["observability"]["estimated_terms"])
     assert cal["reference"]["yaw_source"] == "none"
+
+
+def test_a_report_that_cannot_be_written_is_one_line_exit_2(runs, tmp_path, capsys):
+    """The plot and the table are written in forked children: their failure still reaches the
+    user as one line and exit 2."""
+    _, out, _ = runs("moderate_turn")
+    tlog = next(out.parent.glob("*.tlog"))
+    bad = tmp_path / "out"
+    (bad / "deviation.png").mkdir(parents=True)  # a directory where the plot should go
+    capsys.readouterr()
+    assert cli.main(["replay", str(tlog), "--out", str(bad), "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "could not write" in err[0] and "deviation.png" in err[0], err
+    assert (bad / "calibration.json").exists() and (bad / "heading.csv").exists()

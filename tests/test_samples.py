@@ -66,7 +66,7 @@ def test_param_change_mid_log_is_undone_piecewise():
     log = LogData("x", "tlog", (mag,), att_stream(t, roll, pitch, yaw), gps_stream(t), events,
                   1.78e9, "SYSTEM_TIME")
     s = align(log, mag, max_gap_s=1.0)
-    err = s.raw_mG - raw[: len(s.raw_mG)]
+    err = s.raw_mG - raw[np.isin(t, s.t_s)]  # the random attitude jumps: some are dropped
     assert np.abs(err).max() <= 1.0 / 0.9  # a count at most (0 covers -1..1), through DIA_Z
     assert np.abs(err.mean(axis=0)).max() < 0.1  # and no bias: dequantised to the middle
     assert ParamTimeline.from_log(log).final["COMPASS_OFS_X"] == -30.0

@@ -3,6 +3,7 @@
 ``endpoint``  connection strings and byte transports (TCP, UDP in/out, serial)
 ``mavlink``   :class:`MavlinkLink`: heartbeat, parsing, vehicle tracking, reconnects, commands
 ``params``    :class:`ParamClient`: PARAM_REQUEST_READ / PARAM_SET with echo check
+``signing``   MAVLink 2 signing: key from a passphrase, timestamps, the checking parser
 ``errors``    :class:`LinkError`, :class:`LinkTimeout`
 """
 

@@ -17,12 +17,15 @@ class LinkError(Exception):
 
 class LinkTimeout(LinkError, TimeoutError):
     """Nothing came back in time: ``what`` was awaited for ``timeout_s`` seconds (over
-    ``attempts`` sends when the request was repeated)."""
+    ``attempts`` sends when the request was repeated); ``hint`` is the likely cause when the
+    link knows one (e.g. packets dropped for a wrong signature)."""
 
     def __init__(self, what: str, timeout_s: float, *, attempts: int = 1,
-                 endpoint: str | None = None) -> None:
+                 endpoint: str | None = None, hint: str = "") -> None:
         tries = f" after {attempts} attempts" if attempts > 1 else ""
-        super().__init__(f"no {what} within {timeout_s:g} s{tries}", endpoint=endpoint)
+        why = f" ({hint})" if hint else ""
+        super().__init__(f"no {what} within {timeout_s:g} s{tries}{why}", endpoint=endpoint)
         self.what = what
         self.timeout_s = timeout_s
         self.attempts = attempts
+        self.hint = hint

@@ -14,6 +14,9 @@ What the link does in the background (one ``asyncio.TaskGroup``, cancelled on ex
   ``heartbeat_period_s`` — ArduPilot only routes to and streams for peers it has heard;
 - feeds received bytes to pymavlink's parser (``robust_parsing``: CRC errors and garbage become
   BAD_DATA, counted in :attr:`MavlinkLink.stats`, never raised);
+- with ``signing_key`` (MAVLink 2 signing, :mod:`companion.link.signing`): signs everything it
+  sends and drops every frame that is unsigned, wrongly signed or replayed — counted
+  (``unsigned_rejected``, ``bad_signature``), never delivered; parsing goes on after them;
 - tracks the vehicle: the first HEARTBEAT whose autopilot is not MAV_AUTOPILOT_INVALID (a
   component 1 of the same system wins over another component), and its armed state from
   ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``;
@@ -49,6 +52,7 @@ from companion.link.endpoint import (
     parse_endpoint,
 )
 from companion.link.errors import LinkError, LinkTimeout
+from companion.link.signing import SigningParser, frame_is_signed, new_signing, raise_timestamp
 
 __all__ = ["AUTOPILOT_COMPONENT", "STREAM_OF_MESSAGE", "LinkStats", "MavlinkLink", "Message",
            "Subscription", "enum_name", "mavlink", "message_id"]
@@ -124,6 +128,8 @@ class LinkStats:
     packets_lost: int  # gaps in the sequence numbers of the senders we hear
     reconnects: int
     dropped: int  # messages dropped because a consumer (messages or a subscription) was behind
+    unsigned_rejected: int = 0  # signing required: frames without a signature, dropped
+    bad_signature: int = 0  # signing required: wrong key, replayed or stale timestamp, dropped
 
 
 class Subscription:
@@ -191,7 +197,8 @@ class MavlinkLink:
                  heartbeat_period_s: float = 1.0,
                  reconnect_backoff_s: tuple[float, float] = (0.5, 8.0),
                  vehicle_timeout_s: float = 5.0, queue_size: int = 1024,
-                 connect_timeout_s: float = 5.0) -> None:
+                 connect_timeout_s: float = 5.0, signing_key: bytes | None = None,
+                 signing_link_id: int = 0) -> None:
         self.endpoint = parse_endpoint(endpoint) if isinstance(endpoint, str) else endpoint
         if not (1 <= source_system <= 255 and 0 <= source_component <= 255):
             raise ValueError("source_system is 1..255 and source_component 0..255")
@@ -206,6 +213,13 @@ class MavlinkLink:
         self.connect_timeout_s = connect_timeout_s
         # packing (our sequence numbers); message constructors: link.mav.heartbeat_encode(...)
         self.mav = mavlink.MAVLink(_Writer(self), source_system, source_component)
+        # one signing state for sending and parsing, kept across reconnects (replays stay
+        # refused); the key itself is never logged nor shown
+        self._signing = None if signing_key is None else new_signing(signing_key,
+                                                                     link_id=signing_link_id)
+        if self._signing is not None:
+            self.mav.signing = self._signing
+        self._warned_signing: set[str] = set()
         self._parser = self._new_parser()
         self._transport: Transport | None = None
         self._task_group: asyncio.TaskGroup | None = None
@@ -224,11 +238,8 @@ class MavlinkLink:
         self._last_seq: dict[tuple[int, int], int] = {}
         self._counts = collections.Counter[str]()
 
-    @staticmethod
-    def _new_parser() -> Any:
-        parser = mavlink.MAVLink(None)
-        parser.robust_parsing = True
-        return parser
+    def _new_parser(self) -> Any:
+        return SigningParser(self._signing)
 
     # --- lifetime ----------------------------------------------------------------------------
 
@@ -288,13 +299,18 @@ class MavlinkLink:
         """(sysid, compid) of the autopilot, once a HEARTBEAT from it has been seen."""
         return self._vehicle
 
+    @property
+    def signing(self) -> bool:
+        """MAVLink 2 signing is on: what we send is signed, only signed frames are accepted."""
+        return self._signing is not None
+
     async def wait_vehicle(self, timeout_s: float) -> tuple[int, int]:
         try:
             async with asyncio.timeout(timeout_s):
                 await self._vehicle_found.wait()
         except TimeoutError:
             raise LinkTimeout(f"vehicle heartbeat on {self.endpoint}", timeout_s,
-                              endpoint=str(self.endpoint)) from None
+                              endpoint=str(self.endpoint), hint=self._signing_hint()) from None
         assert self._vehicle is not None
         return self._vehicle
 
@@ -318,7 +334,7 @@ class MavlinkLink:
                 await event.wait()
         except TimeoutError:
             raise LinkTimeout(f"vehicle heartbeat on {self.endpoint}", timeout_s,
-                              endpoint=str(self.endpoint)) from None
+                              endpoint=str(self.endpoint), hint=self._signing_hint()) from None
         assert self._heartbeat is not None
         return self._heartbeat
 
@@ -337,7 +353,9 @@ class MavlinkLink:
                          messages_sent=c["messages_sent"], crc_errors=c["crc_errors"],
                          bad_data=c["bad_data"], packets_lost=c["packets_lost"],
                          reconnects=c["reconnects"],
-                         dropped=sum(s.dropped for s in self._subscriptions) + c["dropped"])
+                         dropped=sum(s.dropped for s in self._subscriptions) + c["dropped"],
+                         unsigned_rejected=c["unsigned_rejected"],
+                         bad_signature=c["bad_signature"])
 
     def subscribe(self, *types: str, maxsize: int = 256) -> _SubscriptionScope:
         """``with link.subscribe("PARAM_VALUE") as inbox: msg = await inbox.get()`` — messages
@@ -354,6 +372,8 @@ class MavlinkLink:
     def send_nowait(self, msg: Message) -> None:
         if self._transport is None:
             raise LinkError(f"not connected to {self.endpoint}", endpoint=str(self.endpoint))
+        if self._signing is not None:
+            raise_timestamp(self._signing, time.time())
         self.mav.send(msg)
         self._counts["messages_sent"] += 1
 
@@ -464,6 +484,7 @@ class MavlinkLink:
         self._parser = self._new_parser()  # no half frame carried over from the last connection
         self._last_seq.clear()
         self._heard_on_connection = False
+        self._warned_signing.clear()
         self._connected.set()
         log.info("connected to %s", self.endpoint)
 
@@ -534,8 +555,17 @@ class MavlinkLink:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             reason = str(getattr(msg, "reason", ""))
+            if reason == "Invalid signature":
+                self._reject(bytes(msg.data))
+                return
             self._counts["crc_errors" if "CRC" in reason.upper() else "bad_data"] += 1
             return
+        if self._signing is not None and mtype.startswith("UNKNOWN_"):
+            # pymavlink hands over unknown message ids before it checks signatures
+            frame = bytes(msg.get_msgbuf())
+            if not self._parser.frame_signature_ok(frame):
+                self._reject(frame)
+                return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if src == (self.source_system, self.source_component):
             return  # our own packets echoed back by a router
@@ -552,6 +582,30 @@ class MavlinkLink:
         for sub in self._subscriptions:
             sub.offer(msg)
 
+    def _reject(self, frame: bytes) -> None:
+        """A frame refused by signing: counted, said once per connection, never delivered."""
+        signed = frame_is_signed(frame)
+        kind = "bad_signature" if signed else "unsigned_rejected"
+        self._counts[kind] += 1
+        if kind not in self._warned_signing:
+            self._warned_signing.add(kind)
+            log.warning("%s: dropping %s packets (signing is required; see LinkStats.%s)",
+                        self.endpoint, "wrongly signed or replayed" if signed else "unsigned",
+                        kind)
+
+    def _signing_hint(self) -> str:
+        """Why no vehicle was heard, when signing explains it."""
+        c = self._counts
+        if self._signing is None:
+            return ""
+        if c["bad_signature"]:
+            return (f"{c['bad_signature']} packets with a wrong signature dropped: "
+                    "is it the vehicle's signing key?")
+        if c["unsigned_rejected"]:
+            return (f"{c['unsigned_rejected']} unsigned packets dropped: "
+                    "signing is not set up on the vehicle")
+        return ""
+
     def _on_heartbeat(self, msg: Message, src: tuple[int, int]) -> None:
         if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
             return  # a GCS, a companion, a gimbal...
@@ -559,6 +613,9 @@ class MavlinkLink:
                                      and self._vehicle[1] != AUTOPILOT_COMPONENT):
             log.info("vehicle %d/%d (%s, %s)", src[0], src[1],
                      enum_name("MAV_TYPE", msg.type), enum_name("MAV_AUTOPILOT", msg.autopilot))
+            if self._signing is None and frame_is_signed(msg.get_msgbuf()):
+                log.warning("vehicle %d/%d signs its packets: without a signing key it will "
+                            "ignore what we send", *src)
             self._vehicle = src
             self._vehicle_found.set()
         if src != self._vehicle:

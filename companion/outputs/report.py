@@ -6,6 +6,9 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +50,7 @@ def _compass_json(r: CompassResult) -> dict[str, Any]:
         "fit": {
             "samples_used": f.samples_used,
             "samples_rejected": {"outliers": f.outliers, **r.samples.rejected},
+            "input_quality": r.samples.quality.as_dict(),  # what companion.quality found
             "residual_rms_mG": _num(f.residual_rms_mG, 3),
             "residual_sigma_mG": [_num(v, 3) for v in f.sigma_mG],
             "predicted_heading_error_deg": _num(o.predicted_heading_error_deg, 4),
@@ -74,7 +78,80 @@ def _compass_json(r: CompassResult) -> dict[str, Any]:
             "vertical_term_deg": _num(b.vertical_term_deg, 4),
             "per_sample_heading_noise_deg": _num(b.total_deg, 4),
         },
+        "local_field_anomaly": {
+            "declination_deg": _num(r.anomaly.declination_deg, 4),
+            "inclination_deg": _num(r.anomaly.inclination_deg, 4),
+            "intensity_pct": _num(r.anomaly.intensity_pct, 4),
+            "declination_sigma_deg": _num(r.anomaly.declination_sigma_deg, 4),
+            "inclination_sigma_deg": _num(r.anomaly.inclination_sigma_deg, 4),
+            "intensity_sigma_pct": _num(r.anomaly.intensity_sigma_pct, 4),
+            "estimated": list(r.anomaly.estimated),
+        },
+        "measured_field": _measured_json(r),
+        "true_heading_error_deg": _num(r.true_heading_error_deg, 4),
+        "declination_sigma_deg": _num(r.declination_sigma_deg, 4),
     }
+
+
+def _measured_json(r: CompassResult) -> dict[str, Any]:
+    """Heading-errors paper (1)-(3) over the samples used: mean, predicted 1σ per sample (the
+    median of (6), (13), (17)) and the scatter seen, fields in nT."""
+    m, used = r.measured, r.fit.weights > 0
+    out: dict[str, Any] = {}
+    for name, value, sigma, scale, unit in (
+            ("total", m.total_mG, m.total_sigma_mG, 100.0, "nT"),
+            ("horizontal", m.horizontal_mG, m.horizontal_sigma_mG, 100.0, "nT"),
+            ("vertical", m.vertical_mG, m.vertical_sigma_mG, 100.0, "nT"),
+            ("inclination", m.inclination_deg, m.inclination_sigma_deg, 1.0, "deg"),
+            ("declination", m.declination_deg, m.declination_sigma_deg, 1.0, "deg")):
+        v, sd = value[used], sigma[used]
+        ok = np.isfinite(v)
+        out[f"{name}_{unit}"] = _num(scale * np.mean(v[ok]), 3) if ok.any() else None
+        out[f"{name}_sigma_{unit}"] = _num(scale * np.median(sd[ok]), 3) if ok.any() else None
+        out[f"{name}_scatter_{unit}"] = _num(scale * np.std(v[ok]), 3) if ok.any() else None
+    return out
+
+
+def local_field_json(cal: Calibration) -> dict[str, Any]:
+    """The local field: the chart's plus what the joint fit estimated (with its σ), else the
+    chart's value with the field model's own uncertainty (WMM error model)."""
+    ef, a = cal.earth_field, cal.anomaly
+    est = set(a.estimated)
+
+    def sig(name: str, anomaly_sigma: float, chart_sigma: float) -> float | None:
+        return _num(anomaly_sigma if name in est else chart_sigma, 4)
+
+    intensity = ef.total_nT * (1.0 + a.intensity_pct / 100.0)
+    return {
+        "declination_deg": _num(ef.declination_deg + a.declination_deg, 4),
+        "inclination_deg": _num(ef.inclination_deg + a.inclination_deg, 4),
+        "intensity_nT": _num(intensity, 1),
+        "declination_sigma_deg": sig("declination", a.declination_sigma_deg,
+                                     ef.declination_sigma_deg),
+        "inclination_sigma_deg": sig("inclination", a.inclination_sigma_deg,
+                                     ef.inclination_sigma_deg),
+        "intensity_sigma_nT": _num(ef.total_nT * a.intensity_sigma_pct / 100.0
+                                   if "intensity" in est else ef.intensity_sigma_nT, 1),
+        "declination_anomaly_deg": _num(a.declination_deg, 4),
+        "inclination_anomaly_deg": _num(a.inclination_deg, 4),
+        "intensity_anomaly_pct": _num(a.intensity_pct, 4),
+        "declination_anomaly_sigma_deg": _num(a.declination_sigma_deg, 4),
+        "inclination_anomaly_sigma_deg": _num(a.inclination_sigma_deg, 4),
+        "intensity_anomaly_sigma_pct": _num(a.intensity_sigma_pct, 4),
+        "estimated": list(a.estimated),
+        "not_estimated": dict(a.not_estimated),
+        "chart": {"model": _model_name(ef.model),
+                  "declination_deg": _num(ef.declination_deg, 4),
+                  "inclination_deg": _num(ef.inclination_deg, 4),
+                  "intensity_nT": _num(ef.total_nT, 1),
+                  "declination_sigma_deg": _num(ef.declination_sigma_deg, 4),
+                  "inclination_sigma_deg": _num(ef.inclination_sigma_deg, 4),
+                  "intensity_sigma_nT": _num(ef.intensity_sigma_nT, 1)},
+    }
+
+
+def _model_name(model: str) -> str:
+    return "WMMHR2025" if model == "wmmhr" else "WMM2025"
 
 
 def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
@@ -85,7 +162,7 @@ def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
         "source": source,
         "status": cal.status,
         "earth_field": {
-            "model": ef.model.upper() + "2025" if ef.model == "wmm" else "WMMHR2025",
+            "model": _model_name(ef.model),
             "north_nT": _num(ef.north_nT, 1), "east_nT": _num(ef.east_nT, 1),
             "down_nT": _num(ef.down_nT, 1), "declination_deg": _num(ef.declination_deg, 3),
             "inclination_deg": _num(ef.inclination_deg, 3), "lat_deg": _num(ef.lat_deg, 5),
@@ -93,6 +170,7 @@ def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
         },
         "reference": {"yaw_source": cal.reference.yaw_source, "circular": cal.reference.circular,
                       "ek3_src1_yaw": cal.reference.ek3_src1_yaw, "reason": cal.reference.reason},
+        "local_field": local_field_json(cal),
         "params_source": cal.params_source,
         "warnings": list(cal.warnings),
         "compasses": [_compass_json(r) for r in cal.compasses],
@@ -147,13 +225,23 @@ def heading_csv(cal: Calibration) -> str:
             np.degrees(first.samples.pitch_rad[rows]), first.reference_heading_deg[rows],
             first.declination_deg[rows]]
     for r in cal.compasses:
+        m = r.measured
+        field_cols = {"total_mG": m.total_mG, "horizontal_mG": m.horizontal_mG,
+                      "vertical_mG": m.vertical_mG, "inclination_deg": m.inclination_deg,
+                      "declination_measured_deg": m.declination_deg,
+                      "total_sigma_mG": m.total_sigma_mG,
+                      "horizontal_sigma_mG": m.horizontal_sigma_mG,
+                      "vertical_sigma_mG": m.vertical_sigma_mG,
+                      "inclination_sigma_deg": m.inclination_sigma_deg,
+                      "declination_measured_sigma_deg": m.declination_sigma_deg}
         cols += [f"c{r.index}_heading_raw_deg", f"c{r.index}_heading_vehicle_deg",
-                 f"c{r.index}_heading_compensated_deg"]
+                 f"c{r.index}_heading_compensated_deg"] + [f"c{r.index}_{k}" for k in field_cols]
         grid = t_s[rows] + first.samples.boot[rows] * 1e9
         own = r.samples.t_s + r.samples.boot * 1e9
         idx = np.clip(np.searchsorted(own, grid), 0, len(own) - 1)
         near = np.abs(own[idx] - grid) < 0.05
-        for h in (r.heading_raw_deg, r.heading_vehicle_deg, r.heading_compensated_deg):
+        for h in (r.heading_raw_deg, r.heading_vehicle_deg, r.heading_compensated_deg,
+                  *field_cols.values()):
             data.append(np.where(near, h[idx], np.nan))
     table = np.column_stack(data)
     buf = io.StringIO()
@@ -190,12 +278,54 @@ def deviation_png(cal: Calibration, path: Path) -> None:
     tmp.replace(path)
 
 
-def write_reports(cal: Calibration, out_dir: Path, source: str) -> dict[str, Path]:
-    """Write every report into ``out_dir``; returns their paths by kind."""
+class ReportError(OSError):
+    """A report could not be written."""
+
+
+def _forked(fn: Callable[[], None], what: str) -> Callable[[], None]:
+    """Run ``fn`` in a forked child (the plot and the table each cost more than the rest of
+    the reports together); returns the wait for it, which raises if the child failed."""
+    if not hasattr(os, "fork"):
+        fn()
+        return lambda: None
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: do the one thing, say why not if so, leave without clean-up
+        os.close(read_end)
+        code = 0
+        try:
+            fn()
+        except BaseException as exc:  # noqa: BLE001 - the parent turns this into one line
+            os.write(write_end, str(exc).encode()[:4000])
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(write_end)
+
+    def wait() -> None:
+        with os.fdopen(read_end, "rb") as pipe:
+            why = pipe.read().decode(errors="replace")
+        _, status = os.waitpid(pid, 0)
+        if os.waitstatus_to_exitcode(status) != 0:
+            raise ReportError(f"could not write {what}: {why or 'the writer died'}")
+    return wait
+
+
+def write_reports(cal: Calibration, out_dir: Path, source: str, *,
+                  in_children: bool = False) -> dict[str, Path]:
+    """Write every report into ``out_dir``; returns their paths by kind. ``in_children``: the
+    plot and heading.csv in forked processes, side by side (for a command-line run; not from
+    inside an event loop with sockets and threads of its own)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {k: out_dir / n for k, n in (("json", "calibration.json"), ("param", "calibration.param"),
                                          ("card", "deviation.txt"), ("png", "deviation.png"),
                                          ("csv", "heading.csv"))}
+    slow = {"png": lambda: deviation_png(cal, paths["png"]),
+            "csv": lambda: ardupilot.atomic_write_text(paths["csv"], heading_csv(cal))}
+    waits = [_forked(fn, str(paths[k])) for k, fn in slow.items()] if in_children else []
+    if not in_children:
+        for fn in slow.values():
+            fn()
     ardupilot.atomic_write_text(paths["json"], json.dumps(calibration_json(cal, source), indent=2,
                                                           ensure_ascii=False) + "\n")
     header = [f"companion {__version__} calibration of {source}", f"status: {cal.status}"]
@@ -203,9 +333,26 @@ def write_reports(cal: Calibration, out_dir: Path, source: str) -> dict[str, Pat
                if r.solution.needs_reboot]
     ardupilot.write_param_file(paths["param"], all_params(cal), header)
     ardupilot.atomic_write_text(paths["card"], deviation_text(cal))
-    ardupilot.atomic_write_text(paths["csv"], heading_csv(cal))
-    deviation_png(cal, paths["png"])
+    for wait in waits:
+        wait()
     return paths
+
+
+def local_field_line(cal: Calibration) -> str:
+    """One line: what was estimated of the local field, and what was not and why."""
+    a, parts = cal.anomaly, []
+    for name, unit, fmt in (("declination", "deg", "{:+.3f}°"), ("inclination", "deg", "{:+.3f}°"),
+                            ("intensity", "pct", "{:+.2f} %")):
+        if name in a.estimated:
+            parts.append(f"{name} {fmt.format(getattr(a, f'{name}_{unit}'))} ± "
+                         f"{fmt.format(getattr(a, f'{name}_sigma_{unit}')).lstrip('+')}")
+    line = "Local field vs chart: " + (", ".join(parts) if parts else "chart kept")
+    why: dict[str, list[str]] = {}
+    for name, reason in a.not_estimated:
+        why.setdefault(reason, []).append(name)
+    for reason, names in why.items():
+        line += f"; {', '.join(names)} not estimated: {reason}"
+    return line
 
 
 def summary(cal: Calibration, paths: dict[str, Path] | None = None) -> str:
@@ -215,6 +362,7 @@ def summary(cal: Calibration, paths: dict[str, Path] | None = None) -> str:
                  f"{ef.decimal_year:.2f}): H {ef.horizontal_nT:.0f} nT, Z {ef.down_nT:.0f} nT, "
                  f"declination {ef.declination_deg:+.2f}°")
     lines.append(f"Reference yaw: {cal.reference.yaw_source} ({cal.reference.reason})")
+    lines.append(local_field_line(cal))
     for w in cal.warnings:
         lines.append("WARNING: " + w)
     for r in cal.compasses:
@@ -230,11 +378,23 @@ def summary(cal: Calibration, paths: dict[str, Path] | None = None) -> str:
         lines.append(f"  motion: headings span {o.heading_span_deg:.0f}°, roll "
                      f"{o.roll_range_deg[0]:+.1f}..{o.roll_range_deg[1]:+.1f}°, pitch "
                      f"{o.pitch_range_deg[0]:+.1f}..{o.pitch_range_deg[1]:+.1f}°")
+        excluded = {k: n for k, n in r.samples.rejected.items() if n}
+        if excluded or r.fit.outliers:
+            lines.append("  excluded: " + ", ".join(
+                [f"{n} {k.replace('_', ' ')}" for k, n in excluded.items()]
+                + [f"{r.fit.outliers} outliers"] * bool(r.fit.outliers)))
         for m in o.missing_motion:
             lines.append(f"  needed: {m}")
         if r.fit.kept:
             lines.append(f"  not seen in this motion, kept at the current calibration: "
                          f"{', '.join(r.fit.kept)}")
+        mf = _measured_json(r)
+        lines.append(f"  measured field: T {mf['total_nT']:.0f} nT, H {mf['horizontal_nT']:.0f}"
+                     f" nT, Z {mf['vertical_nT']:.0f} nT, inclination "
+                     f"{mf['inclination_deg']:.2f}°" + (
+                         f", declination {mf['declination_deg']:+.2f}°"
+                         if mf["declination_deg"] is not None else "")
+                     + f"; true heading error {r.true_heading_error_deg:.3f}° predicted")
         if not r.solution.rotation_kept:
             lines.append(f"  soft-iron rotation {r.solution.rotation_deg:.3f}° dropped "
                          f"(costs ≤ {r.solution.dropped_rotation_heading_deg:.3f}° heading)")

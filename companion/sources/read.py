@@ -10,7 +10,8 @@ that were looked for.
 Tlogs are read by :mod:`companion.sources.fasttlog` and .bin logs by
 :mod:`companion.sources.fastbin` (numpy, the default) or, with ``reader="pymavlink"``, by
 :mod:`companion.sources.tlog` and :mod:`companion.sources.dataflash`, the references they
-reproduce.
+reproduce. The fast .bin reader reads on past a damaged record (``resync``) where DFReader stops
+and drops the rest of the log: one flipped type byte must not cost the whole flight.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from companion.sources import LogData, LogError, dataflash, fastbin, fasttlog, t
 HEAD_BYTES = 16
 Reader = Callable[[str], LogData]
 TLOG_READERS: dict[str, Reader] = {"fast": fasttlog.read_tlog_fast, "pymavlink": tlog.read_tlog}
-BIN_READERS: dict[str, Reader] = {"fast": fastbin.read_dataflash_fast,
+BIN_READERS: dict[str, Reader] = {"fast": lambda p: fastbin.read_dataflash_fast(p, resync=True),
                                   "pymavlink": dataflash.read_dataflash}
 SUFFIXES = {".tlog": "tlog"}
 MAG_MESSAGES = {"tlog": tuple(tlog.MAG_MESSAGES), "bin": dataflash.MAG_MESSAGES}

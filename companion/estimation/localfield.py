@@ -1,0 +1,328 @@
+"""The local geomagnetic field: a joint fit with the Poisson model, and the field as measured.
+
+Joint fit. The vessel paper's model (5) refers the magnetometer to the chart: ``T = C·Tg``
+with ``Tg`` from the World Magnetic Model, and names the chart's constant error as a limit of
+the method. Where the sea disagrees with the chart, the local field is
+
+    Tg' = (1 + ε) · R(δD, δI) · Tg          declination δD, inclination δI, intensity ε
+
+and every sample reads ``T'_i = (I + F) C_i Tg'(α) + M``, α = (δD, δI, ε). Gauss-Newton on the
+12 Poisson terms and the anomalies together: at the current (F̂, α̂) the differences
+``Δ_i = T'_i − C_i Tg'(α̂)`` are linear in ``S = [F | M]`` (vessel paper (6)-(8)) and, to first
+order, in δα through ``K_i = (I + F̂) C_i ∂Tg'/∂α``:
+
+    Δ_i = S [T_i; 1] + K_i δα
+
+A field error fixed in the earth is told from soft iron fixed in the hull by the motion: the
+inclination by turning (a rotation about a horizontal earth axis turns with the heading in the
+body), the declination by rolling (a rotation about the vertical is a rotation about the body's
+z axis only on a level hull — F absorbs it there, and the true heading stays right anyway), and
+only with a trusted true heading. The intensity is *not* separable from the overall gain of the
+magnetometer with the ship's iron (``(I + F)(1 + ε) = I + F'`` for every attitude): it is
+estimated only when the user vouches for that gain (the trace of F held at the current
+calibration's), otherwise the chart's intensity is kept and the report says why.
+
+Measured field. After compensation, the heading-errors paper's (1)-(3): total T, vertical η and
+horizontal H of the levelled field, inclination θ = atan(η/H), and the declination as the
+difference of the reference's true heading and the compass's magnetic heading. Their errors from
+the component noise σk (paper (4)-(6): σT = σk, σθ² = σk²/T² (cos²θ + sin²θ sin²ψ)) and the
+vertical error σB of the attitude reference ((10)-(13): ση = H σB, σH = η σB, σθ = σB), added as
+independent; the heading's is (17), and the declination's adds the reference heading's own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion import frames, geomag
+from companion.estimation.fit import (OBSERVED_RATIO, TERMS, PoissonFit, Prior, fit_poisson,
+                                      stable_inverse)
+from companion.model import PoissonModel
+
+Array = NDArray[np.float64]
+ANOMALY_TERMS = ("declination", "inclination", "intensity")
+ANOMALY_PRIOR_SIGMA = np.array([np.radians(5.0), np.radians(5.0), 0.10])  # rad, rad, fraction
+CHART_RATIO = 4.0  # an anomaly is the data's when they fix it this much better than the chart
+SCALE_PINNED = 1e-5  # σ of the trace of F when the user vouches for the magnetometer's gain
+ITERATIONS = 12  # Gauss-Newton passes at most (three or four suffice)
+CONVERGED = 1e-8  # rad (and fraction): a step this small ends the passes
+JOINT_SAMPLES = 40_000  # the passes run on at most this many samples, then one on all
+
+
+@dataclass(frozen=True)
+class FieldAnomaly:
+    """Local field minus chart, and how well it is known (zeros and NaN sigmas: not estimated)."""
+
+    declination_deg: float = 0.0
+    inclination_deg: float = 0.0
+    intensity_pct: float = 0.0
+    declination_sigma_deg: float = float("nan")
+    inclination_sigma_deg: float = float("nan")
+    intensity_sigma_pct: float = float("nan")
+    estimated: tuple[str, ...] = ()
+    not_estimated: tuple[tuple[str, str], ...] = ()  # (term, why)
+
+    def apply(self, field_ned_mG: ArrayLike) -> Array:
+        """The local field (N, 3) NED mG from the chart's."""
+        return geomag.apply_anomaly(field_ned_mG, self.declination_deg, self.inclination_deg,
+                                    self.intensity_pct)
+
+    @property
+    def values(self) -> Array:
+        """(δD rad, δI rad, ε fraction): the joint fit's parameters."""
+        return np.array([np.radians(self.declination_deg), np.radians(self.inclination_deg),
+                         self.intensity_pct / 100.0])
+
+
+def anomaly_result(values: Array, sigmas: Array, estimated: tuple[str, ...],
+             not_estimated: tuple[tuple[str, str], ...]) -> FieldAnomaly:
+    d, i, e = values
+    sd, si, se = sigmas
+    return FieldAnomaly(float(np.degrees(d)), float(np.degrees(i)), float(100.0 * e),
+                        float(np.degrees(sd)), float(np.degrees(si)), float(100.0 * se),
+                        estimated, not_estimated)
+
+
+def _field_and_derivatives(chart_ned_mG: Array, values: Array) -> tuple[Array, Array]:
+    """Local field (N, 3) and its derivatives (N, 3, 3) by (δD, δI, ε), NED mG."""
+    d0 = np.arctan2(chart_ned_mG[:, 1], chart_ned_mG[:, 0])
+    i0 = np.arctan2(chart_ned_mG[:, 2], np.hypot(chart_ned_mG[:, 0], chart_ned_mG[:, 1]))
+    f0 = np.linalg.norm(chart_ned_mG, axis=1)
+    dd, di, eps = values
+    d, i, f = d0 + dd, i0 + di, f0 * (1.0 + eps)
+    cd, sd, ci, si = np.cos(d), np.sin(d), np.cos(i), np.sin(i)
+    b = f[:, None] * np.stack([ci * cd, ci * sd, si], 1)
+    db_dd = f[:, None] * np.stack([-ci * sd, ci * cd, np.zeros_like(d)], 1)
+    db_di = f[:, None] * np.stack([-si * cd, -si * sd, ci], 1)
+    db_de = f0[:, None] * np.stack([ci * cd, ci * sd, si], 1)
+    return b, np.stack([db_dd, db_di, db_de], 2)
+
+
+@dataclass(frozen=True, eq=False)
+class JointFit:
+    fit: PoissonFit  # its covariance the Poisson terms' marginal, anomalies included
+    anomaly: FieldAnomaly
+    covariance: Array  # (12 + k, 12 + k): TERMS, then the estimated anomalies
+
+
+def fit_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_rad: ArrayLike,
+              chart_ned_mG: ArrayLike, *, estimate: tuple[str, ...],
+              prior: Prior | None = None, known_scale: bool = False,
+              chart_sigma: ArrayLike | None = None,
+              not_estimated: tuple[tuple[str, str], ...] = ()) -> JointFit:
+    """Poisson model and local-field anomalies ``estimate`` (names of ANOMALY_TERMS) from raw
+    samples (N, 3) mG, the reference attitude (N,) rad and the chart field (N, 3) NED mG.
+
+    ``chart_sigma``: the chart's own uncertainty (δD rad, δI rad, ε), the field model's error
+    model. An anomaly the motion does not fix ``CHART_RATIO`` times better than that (or ten
+    times better than its loose prior) is dropped and the fit repeated without it — the chart
+    is then as good — with the reason in ``not_estimated``.
+    """
+    raw = np.asarray(raw_mG, dtype=float)
+    roll, pitch, yaw = (np.asarray(a, dtype=float) for a in (roll_rad, pitch_rad, yaw_rad))
+    chart = np.asarray(chart_ned_mG, dtype=float)
+    robust = fit_poisson(frames.earth_to_body(chart, roll, pitch, yaw), raw, prior=prior)
+    if not estimate:
+        return JointFit(robust, anomaly_result(np.zeros(3), np.full(3, np.nan), (), not_estimated),
+                        robust.covariance)
+    use = robust.weights > 0
+    cols = [ANOMALY_TERMS.index(n) for n in estimate]
+    k = len(cols)
+    r, ro, pi, ya, ch = raw[use], roll[use], pitch[use], yaw[use], chart[use]
+    w = robust.weights[use]
+    s_hat = robust.model.matrix.copy()  # (3, 4)
+    alpha = np.zeros(3)
+    var = robust.sigma_mG ** 2
+    p_prec = np.zeros(12 + k)
+    p_mean = np.zeros(12 + k)
+    if prior is not None:
+        p_prec[:12] = 1.0 / prior.sigma ** 2
+        p_mean[:12] = prior.model.matrix.ravel()
+    p_prec[12:] = 1.0 / ANOMALY_PRIOR_SIGMA[cols] ** 2  # mean: the chart (no anomaly)
+    trace = np.zeros(12 + k)
+    trace[[0, 5, 10]] = 1.0  # a + e + k
+    scale_prec = 1.0 / SCALE_PINNED ** 2 if known_scale else 0.0
+    trace_mean = float(np.trace(prior.model.soft_iron_F)) if prior is not None else 0.0
+
+    dcm = frames.euler_to_dcm(ro, pi, ya)  # body -> NED, once: every pass rotates with it
+    cov, res = np.zeros((12 + k, 12 + k)), np.zeros((0, 3))
+
+    def gauss_newton(sel: slice, thin: float) -> tuple[Array, Array, Array]:
+        """One step on the samples ``sel`` (each standing for ``thin``): (x, cov, residuals)."""
+        b, db = _field_and_derivatives(ch[sel], alpha)
+        fields = np.concatenate([b[:, :, None], db[:, :, cols]], axis=2)  # (N, 3, 1 + k)
+        rotated = np.einsum("nji,njc->nic", dcm[sel], fields)  # into the body: C^T (eq. 4-5)
+        t = rotated[:, :, 0]  # T_i, with the local field
+        kk = np.einsum("ij,njc->nic", np.eye(3) + s_hat[:, :3], rotated[:, :, 1:])  # (N, 3, k)
+        a = np.hstack([t, np.ones((len(t), 1))])  # (N, 4)
+        delta = r[sel] - t  # Δ (6)
+        ws = w[sel] * thin
+        info = np.zeros((12 + k, 12 + k))
+        rhs = np.zeros(12 + k)
+        for j in range(3):
+            aw = a * (ws / var[j])[:, None]
+            kw = kk[:, j, :] * (ws / var[j])[:, None]
+            sl = slice(4 * j, 4 * j + 4)
+            info[sl, sl] = aw.T @ a
+            info[sl, 12:] = aw.T @ kk[:, j, :]
+            info[12:, sl] = info[sl, 12:].T
+            info[12:, 12:] += kw.T @ kk[:, j, :]
+            rhs[sl] = aw.T @ delta[:, j]
+            rhs[12:] += kw.T @ delta[:, j]
+        # priors: the Poisson terms at the current calibration, the anomalies at the chart
+        # (unknowns: S itself and the step δα, so the anomaly prior pulls on α̂ + δα)
+        info += np.diag(p_prec) + scale_prec * np.outer(trace, trace)
+        rhs[:12] += p_prec[:12] * p_mean[:12]
+        rhs[12:] -= p_prec[12:] * alpha[cols]
+        rhs += scale_prec * trace * trace_mean
+        cov = stable_inverse(info)
+        x = cov @ rhs
+        res = delta - a @ x[:12].reshape(3, 4).T - np.einsum("nic,c->ni", kk, x[12:])
+        return x, cov, res
+
+    def advance(sel: slice, thin: float) -> bool:
+        """Take one step; has it settled?"""
+        nonlocal s_hat, var, cov, res
+        x, cov, res = gauss_newton(sel, thin)
+        s_hat = x[:12].reshape(3, 4)
+        alpha[cols] += x[12:]
+        ws = w[sel]
+        var = np.maximum(np.einsum("ni,ni->i", res * ws[:, None], res) / max(ws.sum() - 4, 1),
+                         1e-6)
+        return bool(np.all(np.abs(x[12:]) < CONVERGED))
+
+    step = max(1, len(r) // JOINT_SAMPLES)
+    for _ in range(ITERATIONS):  # on an even subsample until the anomalies settle
+        if advance(slice(None, None, step), float(step)):
+            break
+    if step > 1:  # then once on every sample
+        advance(slice(None), 1.0)
+    sigma = np.full(3, np.nan)
+    sigma[cols] = np.sqrt(np.diag(cov)[12:])
+    unseen = unseen_anomalies(estimate, sigma, chart_sigma)
+    if unseen:
+        return fit_joint(raw, roll, pitch, yaw, chart, prior=prior, known_scale=known_scale,
+                         estimate=tuple(n for n in estimate if n not in unseen),
+                         chart_sigma=chart_sigma,
+                         not_estimated=not_estimated + tuple(unseen.items()))
+    rms = float(np.sqrt(np.mean(np.sum(res ** 2, axis=1))))
+    fit = PoissonFit(PoissonModel.from_matrix(s_hat), cov[:12, :12], np.sqrt(var), rms,
+                     robust.weights, robust.outliers, prior)
+    return JointFit(fit, anomaly_result(alpha, sigma, estimate, not_estimated), cov)
+
+
+def unseen_anomalies(estimate: tuple[str, ...], sigma: Array,
+                     chart_sigma: ArrayLike | None) -> dict[str, str]:
+    """The anomalies of ``estimate`` the data do not fix well enough, and why: their σ (3,)
+    must be ten times below the loose prior's and CHART_RATIO times below the chart's own."""
+    bar = OBSERVED_RATIO * ANOMALY_PRIOR_SIGMA
+    if chart_sigma is not None:
+        bar = np.minimum(bar, np.asarray(chart_sigma, float) / CHART_RATIO)
+    out = {}
+    for n in estimate:
+        c = ANOMALY_TERMS.index(n)
+        if not sigma[c] < bar[c]:
+            out[n] = (f"the motion fixes it no better than the chart (σ {_in_units(c, sigma[c])} "
+                      f"against the chart's {_in_units(c, bar[c] * CHART_RATIO)})"
+                      if chart_sigma is not None else "the motion does not show it")
+    return out
+
+
+def _in_units(col: int, value: float) -> str:
+    return f"{100.0 * value:.2f} %" if col == 2 else f"{np.degrees(value):.3f}°"
+
+
+def combine(anomalies: list[FieldAnomaly]) -> FieldAnomaly:
+    """One local field from several compasses' estimates: per term the inverse-variance mean,
+    with the smallest single σ (the compasses share the reference heading, so their errors are
+    not independent and the √n of independent estimates is not claimed)."""
+    if len(anomalies) == 1:
+        return anomalies[0]
+    out: dict[str, float] = {}
+    estimated = tuple(n for n in ANOMALY_TERMS if any(n in a.estimated for a in anomalies))
+    for name, unit in zip(ANOMALY_TERMS, ("deg", "deg", "pct")):
+        have = [a for a in anomalies if name in a.estimated]
+        if not have:
+            continue
+        v = np.array([getattr(a, f"{name}_{unit}") for a in have])
+        sd = np.array([getattr(a, f"{name}_sigma_{unit}") for a in have])
+        out[f"{name}_{unit}"] = float(np.sum(v / sd ** 2) / np.sum(1.0 / sd ** 2))
+        out[f"{name}_sigma_{unit}"] = float(sd.min())
+    why = {n: w for a in anomalies for n, w in a.not_estimated if n not in estimated}
+    return FieldAnomaly(**out, estimated=estimated, not_estimated=tuple(why.items()))
+
+
+def estimable_anomalies(measured_heading: bool, circular: bool, known_scale: bool
+                        ) -> tuple[tuple[str, ...], tuple[tuple[str, str], ...]]:
+    """Which anomalies a reference allows, and why the others are not estimated."""
+    if circular:
+        why = "the reference heading is the compass's own"
+        return (), tuple((n, why) for n in ANOMALY_TERMS)
+    names, why = [], []
+    if measured_heading:
+        names.append("declination")
+    else:
+        why.append(("declination", "no true-heading reference: the chart's declination is kept"))
+    names.append("inclination")
+    if known_scale:
+        names.append("intensity")
+    else:
+        why.append(("intensity", "not separable from the magnetometer's overall gain with the "
+                    "ship's iron; give --known-scale to trust that gain"))
+    return tuple(names), tuple(why)
+
+
+@dataclass(frozen=True, eq=False)
+class MeasuredField:
+    """Heading-errors paper (1)-(3) per sample, after compensation, with predicted 1σ errors."""
+
+    total_mG: Array  # (N,) T (1)
+    horizontal_mG: Array  # (N,) H (2)
+    vertical_mG: Array  # (N,) η (2), positive down
+    inclination_deg: Array  # (N,) θ (2)
+    declination_deg: Array  # (N,) true heading of the reference − magnetic heading; NaN without
+    total_sigma_mG: Array
+    horizontal_sigma_mG: Array
+    vertical_sigma_mG: Array
+    inclination_sigma_deg: Array
+    declination_sigma_deg: Array
+
+
+def measured_field(body_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike,
+                   true_heading_rad: ArrayLike | None, *, sigma_k_mG: float,
+                   sigma_B_deg: float, sigma_reference_deg: float = 0.0) -> MeasuredField:
+    """T, H, η, θ and the declination of compensated body fields (N, 3) mG at the given roll
+    and pitch (N,) rad; ``true_heading_rad`` (N,) the reference's true heading, or None."""
+    b = np.atleast_2d(np.asarray(body_mG, dtype=float))
+    roll, pitch = np.asarray(roll_rad, float), np.asarray(pitch_rad, float)
+    lvl = frames.euler_to_dcm(roll, pitch, np.zeros_like(roll))
+    h = np.einsum("nij,nj->ni", lvl, b)  # levelled: x north-ish, z down
+    total = np.linalg.norm(b, axis=1)  # (1)
+    horizontal = np.hypot(h[:, 0], h[:, 1])
+    vertical = h[:, 2]
+    theta = np.arctan2(vertical, horizontal)  # (2)
+    psi = frames.heading(b, roll, pitch)  # (3)
+    sb = np.radians(sigma_B_deg)
+    s_theta_k2 = (sigma_k_mG / total) ** 2 * (np.cos(theta) ** 2
+                                              + np.sin(theta) ** 2 * np.sin(psi) ** 2)  # (6)
+    sigma_psi = np.sqrt((sigma_k_mG / horizontal) ** 2 + (sb * np.tan(theta)) ** 2)  # (17)
+    if true_heading_rad is None:
+        decl = np.full(len(b), np.nan)
+        s_decl = np.full(len(b), np.nan)
+    else:
+        decl = np.degrees(frames.wrap_pi(np.asarray(true_heading_rad, float) - psi))
+        s_decl = np.hypot(np.degrees(sigma_psi), sigma_reference_deg)
+    return MeasuredField(
+        total, horizontal, vertical, np.degrees(theta), decl,
+        np.full(len(b), float(sigma_k_mG)),  # (6): σT = σk
+        np.sqrt(sigma_k_mG ** 2 + (vertical * sb) ** 2),  # (6) and (13): σH = η σB
+        np.sqrt(sigma_k_mG ** 2 + (horizontal * sb) ** 2),  # (6) and (13): ση = H σB
+        np.degrees(np.sqrt(s_theta_k2 + sb ** 2)),  # (6) and (13): σθ = σB
+        s_decl)
+
+
+__all__ = ["ANOMALY_TERMS", "FieldAnomaly", "JointFit", "MeasuredField", "TERMS", "anomaly_result",
+           "combine", "estimable_anomalies", "fit_joint", "measured_field", "unseen_anomalies"]
