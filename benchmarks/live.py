@@ -23,8 +23,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import sitl  # noqa: E402
 from companion import service  # noqa: E402
 from companion.live import State  # noqa: E402
+from sitl import evaluate  # noqa: E402
+from sitl.server import SimServer, parse_endpoint  # noqa: E402
+
+PUSH_SCENARIOS = ("moderate_turn", "moderate_compass_yaw", "local_anomaly")
 
 
 def free_port() -> int:
@@ -81,6 +86,55 @@ async def measure(rate_hz: float, seconds: float) -> dict[str, float]:
         sim.wait(10)
 
 
+async def push_at_sea(scenario: str, backups: Path, speedup: float = 40.0) -> dict[str, object]:
+    """``companion run --push --reboot`` against the simulator (in this process, at
+    ``speedup``) until the push is verified; scored on the simulator's truth."""
+    sim = sitl.Simulator(sitl.load_scenario(scenario), seed=3)
+    t0 = time.perf_counter()
+    async with SimServer(sim, endpoint=parse_endpoint("tcp:127.0.0.1:0"), speedup=speedup) as srv:
+        stop = asyncio.Event()
+        task = asyncio.create_task(srv.run(stop=stop))
+        try:
+            result = await service.run(service.RunConfig(
+                endpoint=f"tcp:127.0.0.1:{srv.port}", push=True, reboot=True,
+                push_limit_deg=0.05, push_min_span_deg=359.0, solve_period_s=1.0,
+                backup_dir=backups, max_run_s=150.0,
+                stop_after=(State.VERIFIED, State.ROLLED_BACK)))
+        finally:
+            stop.set()
+            await task
+    wall = time.perf_counter() - t0
+    truth, cal = sim.truth(), result.calibration
+    local = evaluate.local_field_ned_mG(truth)
+    mag, true = [], []
+    for r in cal.compasses:
+        o = r.observability
+        kw = {"max_roll_deg": max(abs(v) for v in o.roll_range_deg),
+              "max_pitch_deg": max(abs(v) for v in o.pitch_range_deg),
+              "attitude_bias_deg": evaluate.attitude_bias_deg(truth)}
+        read = evaluate.vehicle_reader(truth, r.index, sim.params.snapshot())
+        mag.append(evaluate.rms(evaluate.heading_error_deg(read, local, **kw)))
+        decl = float(np.median(r.declination_deg))  # what the companion turns true with
+        true.append(evaluate.rms(evaluate.true_heading_error_deg(read, truth, decl, **kw)))
+    return {"state": result.state.value, "reference": cal.reference.yaw_source,
+            "predicted": max(r.observability.predicted_heading_error_deg for r in cal.compasses),
+            "mag": mag, "true": true, "sim_s": sim.elapsed_s, "wall_s": wall}
+
+
+def push_rows() -> list[str]:
+    import tempfile
+
+    rows = ["| scenario | reference | state | sim s at push | predicted ° | magnetic RMS after ° "
+            "(c1 / c2) | true RMS after ° | wall s |", "|---|---|---|---|---|---|---|---|"]
+    with tempfile.TemporaryDirectory() as d:
+        for name in PUSH_SCENARIOS:
+            r = asyncio.run(push_at_sea(name, Path(d) / name))
+            rows.append(f"| {name} | {r['reference']} | {r['state']} | {r['sim_s']:.0f} | "
+                        f"{r['predicted']:.3f} | {' / '.join(f'{v:.3f}' for v in r['mag'])} | "
+                        f"{' / '.join(f'{v:.3f}' for v in r['true'])} | {r['wall_s']:.0f} |")
+    return rows
+
+
 def main(seconds: float = 12.0) -> list[str]:
     rows = ["| stream rate Hz | messages/s in | CPU µs/message | CPU % of a core | "
             "latency median µs | latency p99 µs |", "|---|---|---|---|---|---|"]
@@ -89,6 +143,9 @@ def main(seconds: float = 12.0) -> list[str]:
         rows.append(f"| {rate:.0f} | {r['messages_per_s']:.0f} | {r['cpu_us_per_message']:.0f} | "
                     f"{r['cpu_percent']:.1f} | {r['latency_median_us']:.0f} | "
                     f"{r['latency_p99_us']:.0f} |")
+    rows += ["", "Live push at sea (40× speed-up, push at ≤ 0.05° predicted after a full turn; "
+             "scored on the truth after the reboot, independent headings and tilts seen):", "",
+             *push_rows()]
     print("\n".join(rows))
     return rows
 

@@ -96,6 +96,15 @@ def message_time_s(msg: Any) -> float | None:
     return None
 
 
+def _keep_from(pending: list[Any], t_s: float) -> list[Any]:
+    """The buffered messages still needed after a flush: those stamped ``t_s`` or later, and
+    the unstamped ones (GPS_RAW_INT is on the UNIX clock, not the boot clock) that arrived
+    after the first of those — not every GPS fix since the start, flush after flush."""
+    times = [message_time_s(m) for m in pending]
+    first = next((i for i, t in enumerate(times) if t is not None and t >= t_s), len(pending))
+    return [m for m, t in zip(pending[first:], times[first:]) if t is None or t >= t_s]
+
+
 class Collector:
     """Collects, aligns and solves; keeps the state. One per vehicle."""
 
@@ -217,9 +226,7 @@ class Collector:
                                                                 s.field_ned_mG[-1, 0])))
         self._year = geomag.decimal_year(cut + data.unix_offset_s) \
             if math.isfinite(data.unix_offset_s) else None
-        keep_from = cut - CONTEXT_S
-        self._pending = [m for m in self._pending
-                         if (message_time_s(m) or keep_from) >= keep_from]
+        self._pending = _keep_from(self._pending, cut - CONTEXT_S)
         return added
 
     def _measure_lag(self, s: Any) -> None:

@@ -342,3 +342,33 @@ def test_live_estimates_and_compensates_the_lag(tmp_path):
 
     sim, result = asyncio.run(body())
     assert result.collector.lag_s == pytest.approx(0.08, abs=0.01)
+
+
+def test_the_collectors_buffer_stays_bounded_gps_included():
+    """GPS_RAW_INT carries no boot time: it was kept at every flush, so eight hours at sea grew
+    the buffer (and each flush's work) without end. After many flushes only the context is
+    left, GPS fixes as well."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from companion.live import Collector
+    from companion.pipeline import Settings
+    from sitl.server import request_logging_rates
+
+    sim = sitl.Simulator(sitl.load_scenario("moderate_turn"), seed=1)
+    request_logging_rates(sim, 50.0, 5.0)
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    collector = Collector(Settings(), source=(1, 1))
+    collector.set_params(sim.params.snapshot())
+    sizes = []
+    while sim.elapsed_s < 240.0:
+        packets = sim.advance(5.0)
+        for (t_us, _), msg in zip(packets, parser.parse_buffer(b"".join(p for _, p in packets))):
+            msg._timestamp = t_us * 1e-6
+            collector.add(msg)
+        collector.flush()
+        sizes.append((len(collector._pending),
+                      sum(m.get_type() == "GPS_RAW_INT" for m in collector._pending)))
+    assert sum(len(r) for r in collector.reservoirs.values()) > 2 * 4000  # it did collect
+    assert max(n for n, _ in sizes[4:]) <= 1.2 * min(n for n, _ in sizes[4:])  # flat
+    assert max(g for _, g in sizes) <= 20  # 5 Hz GPS: the seconds of context, not minutes
