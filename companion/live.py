@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from companion import ardupilot, frames, geomag
+from companion import ardupilot, frames, geomag, quality
 from companion.estimation.lag import LagEstimate, estimate_lag, estimate_lag_vertical
 from companion.pipeline import (LAG_MIN_S, Calibration, Reference, Settings, calibrate_samples,
                                 choose_reference, gps_yaw_track)
@@ -115,6 +115,7 @@ class Collector:
         self.min_samples = min_samples
         self.state = State.COLLECTING
         self.params: dict[str, float] = {}
+        self.unusable: dict[int, tuple[str, ...]] = {}  # compass -> correction params not read
         self.reservoirs: dict[int, SampleReservoir] = {}
         self.messages: dict[int, str] = {}
         self.calibration: Calibration | None = None
@@ -146,6 +147,9 @@ class Collector:
         self.params = dict(params)
         self._corrections.clear()
         self._pending = [m for m in self._pending if m.get_type() not in MAG_MESSAGES]
+        # a compass whose correction is only partly known cannot be undone: left alone
+        self.unusable = {i: lost for i in MAG_MESSAGES.values()
+                         if (lost := quality.missing_compass_params(i, self.params))}
 
     def _correction(self, index: int, params: dict[str, float]) -> ardupilot.CompassCorrection:
         """The correction of compass ``index`` under ``params`` (cached: the hot path)."""
@@ -160,7 +164,7 @@ class Collector:
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self.source:
             return []
         mtype = msg.get_type()
-        if mtype not in WANTED:
+        if mtype not in WANTED or MAG_MESSAGES.get(mtype) in self.unusable:
             return []
         t = message_time_s(msg)
         if t is not None and t < self._boot_t - 1.0:  # the vehicle rebooted
@@ -347,9 +351,9 @@ class Collector:
         else:
             body, predicted = field, math.nan
             decl, decl_sigma = self._declination_deg, math.nan
-        mag_deg = float(np.degrees(frames.heading(body, roll, pitch))[0])
+        lvl = frames.level(body, roll, pitch)[0]  # once: the hot path (frames.heading's way)
+        mag_deg = math.degrees(math.atan2(-lvl[1], lvl[0])) % 360.0
         true_deg = float(frames.wrap_360(mag_deg + decl)) if math.isfinite(decl) else math.nan
-        lvl = frames.level(body, roll, pitch)[0]
         horizontal, vertical = float(np.hypot(lvl[0], lvl[1])), float(lvl[2])
         return [Heading(index, t, mag_deg, true_deg, decl, predicted, r is not None,
                         float(np.hypot(predicted, decl_sigma)), float(np.linalg.norm(body)),

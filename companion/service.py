@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from companion import ardupilot
+from companion import ardupilot, quality
 from companion.ardupilot import ParamError
 from companion.estimation.fit import FitError
 from companion.link.mavlink import MavlinkLink
@@ -202,7 +202,13 @@ class Service:
         got = await self.params.read(NEEDED_PARAMS, timeout_s=5.0)
         if got.get("CUST_ROT_ENABLE", 0.0) > 0:
             got.update(await self.params.read(CUSTOM_ROTATION_PARAMS, timeout_s=5.0))
+        lost = [n for i in (1, 2, 3) for n in quality.missing_compass_params(i, got)]
+        if lost:  # one more try for what a lossy link swallowed
+            got.update(await self.params.read(lost, timeout_s=5.0))
         self.collector.set_params(got)
+        for index, names in self.collector.unusable.items():
+            self.say(f"compass {index} left out: {', '.join(names)} not read from the vehicle, "
+                     "so its correction cannot be undone", MAV_SEVERITY_WARNING)
 
     async def consume(self) -> None:
         assert self.collector is not None

@@ -369,11 +369,11 @@ def test_lossy_link_parses_and_counts_what_the_simulator_did() -> None:
     assert stats.messages_received == counts.delivered  # all that was written, duplicates too
     assert stats.crc_errors == 0 and stats.bad_data == 0
     assert counts.dropped / counts.offered == pytest.approx(0.2, abs=0.03)
-    # each drop is a gap; so is a held-back packet when it is skipped. MavlinkLink today also
-    # takes the late packet's sequence number as the last one, so that the gap is counted again
-    # after it (1 + 1..3 per held packet): measured dropped + 2.6 × held; without that,
-    # dropped + 0.9 × held (a drop next to a held packet is one gap)
-    assert counts.dropped <= stats.packets_lost <= counts.dropped + 4 * counts.held
+    # each drop is a gap; so is a held-back packet when it is skipped (once: the late packet
+    # itself neither counts nor moves the last sequence number), about dropped + 0.9 × held
+    # (a drop next to a held packet is one gap); it was dropped + 2.6 × held when the late
+    # packet's number was taken as the last one and the gap counted again after it
+    assert counts.dropped <= stats.packets_lost <= counts.dropped + 1.2 * counts.held
     # the other way: the vehicle parsed all we sent, and heard what was not dropped
     assert heard.offered <= stats.messages_sent <= heard.offered + 3
     assert sim.heard == heard.delivered

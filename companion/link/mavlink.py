@@ -572,11 +572,10 @@ class MavlinkLink:
         self._counts["messages_received"] += 1
         seq = msg.get_seq()
         last = self._last_seq.get(src)
-        if last is not None:
-            gap = (seq - last - 1) % 256
-            if gap < 128:  # larger: a reordered or repeated packet, not a loss
-                self._counts["packets_lost"] += gap
-        self._last_seq[src] = seq
+        gap = (seq - last - 1) % 256 if last is not None else 0
+        if gap < 128:  # larger: a late or repeated packet, which neither counts nor moves on
+            self._counts["packets_lost"] += gap
+            self._last_seq[src] = seq
         if mtype == "HEARTBEAT":
             self._on_heartbeat(msg, src)
         for sub in self._subscriptions:
