@@ -261,9 +261,8 @@ def realise(cf: CompassFit, current: dict[str, float], settings: Settings,
 
     decl = np.degrees(np.arctan2(s.field_ned_mG[:, 1], s.field_ned_mG[:, 0]))
     ref = frames.wrap_360(np.degrees(s.yaw_rad))
-    hdg_raw = np.degrees(frames.heading(s.raw_mG, roll, pitch))
-    hdg_vehicle = np.degrees(frames.heading(s.published_mG, roll, pitch))
-    hdg_comp = np.degrees(frames.heading(fit.model.correct(s.raw_mG), roll, pitch))
+    hdg_raw, hdg_vehicle, hdg_comp = np.degrees(frames.heading(  # (3, N, 3): one levelling
+        np.stack([s.raw_mG, s.published_mG, fit.model.correct(s.raw_mG)]), roll, pitch))
     used = fit.weights > 0
     if not measured:  # no heading to compare with: the vehicle's yaw is the compass's own
         used = np.zeros_like(used)

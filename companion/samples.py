@@ -18,6 +18,7 @@ Published fields are int16 that ArduPilot truncated toward zero (a C float-to-in
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -109,6 +110,20 @@ def crosses(t_src: Array, boot_src: NDArray[np.int64], breaks: NDArray[np.bool_]
     return out
 
 
+_ATTITUDE_QUALITY: "weakref.WeakKeyDictionary[AttitudeStream, quality.AttitudeQuality]" = \
+    weakref.WeakKeyDictionary()
+
+
+def attitude_quality(att: AttitudeStream) -> quality.AttitudeQuality:
+    """:func:`quality.attitude_quality` of a stream, once per stream (every compass and every
+    pass of the lag estimate aligns against the same attitude)."""
+    aq = _ATTITUDE_QUALITY.get(att)
+    if aq is None:
+        aq = quality.attitude_quality(att.t_s, att.boot, att.roll_rad, att.pitch_rad, att.yaw_rad)
+        _ATTITUDE_QUALITY[att] = aq
+    return aq
+
+
 def attitude_at(att: AttitudeStream, t: Array, boot: NDArray[np.int64], max_gap_s: float,
                 lag_s: float = 0.0, aq: quality.AttitudeQuality | None = None
                 ) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
@@ -116,7 +131,7 @@ def attitude_at(att: AttitudeStream, t: Array, boot: NDArray[np.int64], max_gap_
     and which fell across an attitude jump (not valid either). Rows that
     :func:`quality.attitude_quality` rejects (non-finite, out of time order) are left out."""
     if aq is None:
-        aq = quality.attitude_quality(att.t_s, att.boot, att.roll_rad, att.pitch_rad, att.yaw_rad)
+        aq = attitude_quality(att)
     k = aq.keep
     t_src, boot_src = att.t_s[k], att.boot[k]
     yaw = att.yaw_rad[k].copy()
@@ -245,7 +260,7 @@ def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
     """Aligned, corrected-for-the-vehicle samples of one compass of a log; the yaw comes from
     ``yaw_track`` when one is given (roll and pitch always from the attitude)."""
     a = log.attitude
-    aq = quality.attitude_quality(a.t_s, a.boot, a.roll_rad, a.pitch_rad, a.yaw_rad)
+    aq = attitude_quality(a)
     mq = quality.mag_quality(mag.t_s, mag.boot, mag.field_mG, aq, a.t_s, a.boot)
     if not mq.keep.any():
         raise LogError(f"compass {mag.index}: no usable magnetometer sample ("
