@@ -4,8 +4,9 @@
 
 ``local_anomaly`` (the local field 0.8° / 0.3° / 1 % off WMM2025, a trusted GPS-derived EKF yaw)
 and the same voyage without the anomaly, seed 11. True-heading RMS on independent headings and
-tilts within those seen: the written parameters as the vehicle applies them, turned true with
-the declination the calibration reports (``local_field.declination_deg``).
+tilts within those seen: the companion's own heading (the fitted model, turned true with the
+declination it reports: what NMEA HDT and MQTT carry), and the vehicle's (the written parameters
+as ArduPilot applies them, turned true with its own declination, the chart's).
 """
 
 from __future__ import annotations
@@ -50,16 +51,18 @@ def rows_for(name: str, scenario: sitl.Scenario, workdir: Path) -> list[str]:
         cal = calibrate(log, settings)
         took = time.perf_counter() - t0
         lf = local_field_json(cal)
-        true_rms, mag_rms = [], []
+        true_rms, vehicle_rms = [], []
         for r in cal.compasses:
             o = r.observability
             kw = {"max_roll_deg": max(abs(v) for v in o.roll_range_deg),
                   "max_pitch_deg": max(abs(v) for v in o.pitch_range_deg)}
-            read = evaluate.vehicle_reader(truth, r.index, {**truth["params"], **r.solution.params})
+            ship, _ = evaluate.truth_model(truth, r.index)
+            own = (lambda b, f=r.fit.model, t=ship: f.correct(t.distort(b)))
             true_rms.append(evaluate.rms(evaluate.true_heading_error_deg(
-                read, truth, lf["declination_deg"], **kw)))
-            mag_rms.append(evaluate.rms(evaluate.heading_error_deg(
-                read, evaluate.local_field_ned_mG(truth), **kw)))
+                own, truth, lf["declination_deg"], **kw)))
+            read = evaluate.vehicle_reader(truth, r.index, {**truth["params"], **r.solution.params})
+            vehicle_rms.append(evaluate.rms(evaluate.true_heading_error_deg(
+                read, truth, lf["chart"]["declination_deg"], **kw)))
         pred = max(r.true_heading_error_deg for r in cal.compasses)
         out.append(
             f"| {name} ({an['declination_deg']:g}° / {an['inclination_deg']:g}° / "
@@ -68,14 +71,14 @@ def rows_for(name: str, scenario: sitl.Scenario, workdir: Path) -> list[str]:
             f"{_fmt(lf['inclination_anomaly_deg'], lf['inclination_anomaly_sigma_deg'])} | "
             f"{_fmt(lf['intensity_anomaly_pct'], lf['intensity_anomaly_sigma_pct'])} | "
             f"{' / '.join(f'{v:.3f}' for v in true_rms)} | {pred:.3f} | "
-            f"{' / '.join(f'{v:.3f}' for v in mag_rms)} | {took:.2f} |")
+            f"{' / '.join(f'{v:.3f}' for v in vehicle_rms)} | {took:.2f} |")
     return out
 
 
 def main() -> list[str]:
     rows = ["| scenario (anomaly) | fit | declination anomaly ° | inclination anomaly ° | "
-            "intensity anomaly % | true heading RMS ° (c1 / c2) | predicted true ° | "
-            "magnetic RMS ° | calibrate s |", "|---|---|---|---|---|---|---|---|---|"]
+            "intensity anomaly % | companion true heading RMS ° (c1 / c2) | predicted true ° | "
+            "vehicle true heading RMS ° (its chart declination) | calibrate s |", "|---|---|---|---|---|---|---|---|---|"]
     sc = sitl.load_scenario("local_anomaly")
     with tempfile.TemporaryDirectory() as d:
         rows += rows_for("local_anomaly", sc, Path(d))

@@ -21,7 +21,8 @@ from companion.estimation.observability import (ErrorBudget, Observability, erro
                                                 observability)
 from companion.estimation.lag import LagEstimate, estimate_lag, estimate_lag_vertical
 from companion.estimation.localfield import (ANOMALY_TERMS, FieldAnomaly, MeasuredField, combine,
-                                             estimable_anomalies, fit_joint, measured_field)
+                                             estimable_anomalies, fit_joint, measured_field,
+                                             vehicle_model)
 from companion.estimation.yawfree import fit_yaw_free, fit_yaw_free_joint
 from companion.samples import CompassSamples, ParamTimeline, YawTrack, align, with_lag
 from companion.sources import LogData, LogError, MagStream
@@ -176,8 +177,9 @@ class CompassFit:
     @property
     def rotation_cost_deg(self) -> float:
         """Heading the soft-iron rotation would cost if dropped (decides who gets CUST_ROT)."""
-        s, r = ardupilot.polar_split(self.fit.model)
-        return ardupilot.dropped_rotation_cost_deg(s, self.fit.model, self.field_ned_mG)
+        m = vehicle_model(self.fit.model, self.anomaly.declination_deg)  # what is written
+        s, r = ardupilot.polar_split(m)
+        return ardupilot.dropped_rotation_cost_deg(s, m, self.field_ned_mG)
 
 
 def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
@@ -255,7 +257,9 @@ def realise(cf: CompassFit, current: dict[str, float], settings: Settings,
     s, fit, field_ned = cf.samples, cf.fit, cf.field_ned_mG
     h_mG, z_mG = float(np.hypot(field_ned[0], field_ned[1])), float(field_ned[2])
     roll, pitch = s.roll_rad, s.pitch_rad
-    solution = ardupilot.split_params(fit.model, s.index, current, field_ned,
+    # ArduPilot adds its own (chart) declination: what it gets is referred to the chart
+    solution = ardupilot.split_params(vehicle_model(fit.model, cf.anomaly.declination_deg),
+                                      s.index, current, field_ned,
                                       settings.max_dropped_rotation_deg)
     coef = model.deviation_coefficients(fit.model, h_mG, z_mG)
 

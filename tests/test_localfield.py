@@ -115,18 +115,27 @@ def anomaly_runs(tmp_path_factory):
     return truth, out
 
 
-def true_rms(truth, out) -> dict[int, float]:
-    """True-heading RMS on independent headings and tilts: the .param as the vehicle applies it,
-    turned true with the declination the calibration reports."""
+def true_rms(truth, out, who: str = "companion") -> dict[int, float]:
+    """True-heading RMS on independent headings and tilts. ``companion``: its own heading (the
+    fitted model on the raw field) turned true with the local declination it reports, as NMEA
+    HDT and MQTT carry it; ``vehicle``: the .param as ArduPilot applies it, turned true with its
+    own (the chart's) declination."""
     cal = json.loads((out / "calibration.json").read_text())
     params = {**truth["params"], **read_param_file(out / "calibration.param")}
-    decl = cal["local_field"]["declination_deg"]
+    lf = cal["local_field"]
     res = {}
     for c in cal["compasses"]:
         o = c["observability"]
+        if who == "vehicle":
+            read, decl = evaluate.vehicle_reader(truth, c["index"], params), lf["chart"][
+                "declination_deg"]
+        else:
+            ship, _ = evaluate.truth_model(truth, c["index"])
+            fitted = PoissonModel(np.array(c["soft_iron_F"]), np.array(c["hard_iron_mG"]))
+            read, decl = (lambda b, f=fitted, t=ship: f.correct(t.distort(b))), lf[
+                "declination_deg"]
         err = evaluate.true_heading_error_deg(
-            evaluate.vehicle_reader(truth, c["index"], params), truth, decl,
-            max_roll_deg=max(abs(v) for v in o["roll_range_deg"]),
+            read, truth, decl, max_roll_deg=max(abs(v) for v in o["roll_range_deg"]),
             max_pitch_deg=max(abs(v) for v in o["pitch_range_deg"]))
         res[c["index"]] = evaluate.rms(err)
     return res
@@ -148,6 +157,13 @@ def test_replay_recovers_the_anomaly_and_true_heading(anomaly_runs):
         assert rms <= 0.05, f"compass {index}: true heading {rms:.3f}° RMS"
     chart = true_rms(truth, out["chart"])  # the chart trusted: the anomaly becomes heading error
     assert all(v > 0.2 for v in chart.values()), chart
+    # the vehicle adds its own (chart) declination: what is written is referred to the chart,
+    # exact on a level hull; with tilt at this inclination it keeps part of the error, less
+    # than the chart-trusting fit leaves
+    joint_v, chart_v = true_rms(truth, out["joint"], "vehicle"), true_rms(truth, out["chart"],
+                                                                           "vehicle")
+    for index in joint_v:
+        assert joint_v[index] < chart_v[index] - 0.05, (joint_v, chart_v)
 
 
 def test_default_keeps_the_charts_intensity_and_says_why(anomaly_runs):
@@ -200,14 +216,14 @@ def test_no_anomaly_is_not_invented_and_costs_nothing(tmp_path):
         assert cli.main(["replay", str(tlog), "--out", str(tmp_path / name), "-q", *extra]) == 0
         rms[name] = true_rms(truth, tmp_path / name)
     lf = json.loads((tmp_path / "joint" / "calibration.json").read_text())["local_field"]
-    assert abs(lf["declination_anomaly_deg"]) <= 3 * lf["declination_anomaly_sigma_deg"]
-    assert abs(lf["inclination_anomaly_deg"]) <= 3 * lf["inclination_anomaly_sigma_deg"]
-    # the chart is exact here, so the joint fit can only add its own stated uncertainty —
-    # still far below what trusting a chart costs where it is wrong (its own σ ~0.4°)
+    # what the joint fit finds is within 3σ of the chart: not taken, the chart is kept, so the
+    # result is the chart-trusting one
+    assert lf["estimated"] == [], lf
+    for name in ("declination", "inclination"):
+        assert "consistent with the chart" in lf["not_estimated"][name], lf["not_estimated"]
     for index in rms["joint"]:
         assert rms["joint"][index] <= 0.05, rms
-        assert rms["joint"][index] <= rms["chart"][index] + 3 * lf["declination_anomaly_sigma_deg"], (
-            rms, lf["declination_anomaly_deg"], lf["declination_anomaly_sigma_deg"])
+        assert rms["joint"][index] == pytest.approx(rms["chart"][index], abs=1e-6), rms
 
 
 def test_field_model_wmmhr_is_used_and_cached(tmp_path):

@@ -46,6 +46,7 @@ Array = NDArray[np.float64]
 ANOMALY_TERMS = ("declination", "inclination", "intensity")
 ANOMALY_PRIOR_SIGMA = np.array([np.radians(5.0), np.radians(5.0), 0.10])  # rad, rad, fraction
 CHART_RATIO = 4.0  # an anomaly is the data's when they fix it this much better than the chart
+SIGNIFICANT = 3.0  # ... and find it this many σ away from the chart
 SCALE_PINNED = 1e-5  # σ of the trace of F when the user vouches for the magnetometer's gain
 ITERATIONS = 12  # Gauss-Newton passes at most (three or four suffice)
 CONVERGED = 1e-8  # rad (and fraction): a step this small ends the passes
@@ -202,7 +203,7 @@ def fit_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_
         advance(slice(None), 1.0)
     sigma = np.full(3, np.nan)
     sigma[cols] = np.sqrt(np.diag(cov)[12:])
-    unseen = unseen_anomalies(estimate, sigma, chart_sigma)
+    unseen = unseen_anomalies(estimate, alpha, sigma, chart_sigma)
     if unseen:
         return fit_joint(raw, roll, pitch, yaw, chart, prior=prior, known_scale=known_scale,
                          estimate=tuple(n for n in estimate if n not in unseen),
@@ -214,10 +215,25 @@ def fit_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_
     return JointFit(fit, anomaly_result(alpha, sigma, estimate, not_estimated), cov)
 
 
-def unseen_anomalies(estimate: tuple[str, ...], sigma: Array,
+def vehicle_model(model: PoissonModel, declination_anomaly_deg: float) -> PoissonModel:
+    """The model to write to ArduPilot, which turns the compass true with *its* declination
+    (COMPASS_DEC, from the chart): the joint fit's corrected field turned about the body's z by
+    −δD, so that its heading is the chart's magnetic heading — ``B_v = R_z(−δD) B̂``, i.e.
+    ``I + F_v = (I + F) R_z(δD)``, ``M_v = M``. The companion's own outputs keep the local
+    model and the local declination; on a level hull both give the same true heading."""
+    if declination_anomaly_deg == 0.0:
+        return model
+    d = np.radians(declination_anomaly_deg)
+    rz = np.array([[np.cos(d), -np.sin(d), 0.0], [np.sin(d), np.cos(d), 0.0], [0.0, 0.0, 1.0]])
+    return PoissonModel(model.gain @ rz - np.eye(3), model.hard_iron_mG.copy())
+
+
+def unseen_anomalies(estimate: tuple[str, ...], values: Array, sigma: Array,
                      chart_sigma: ArrayLike | None) -> dict[str, str]:
-    """The anomalies of ``estimate`` the data do not fix well enough, and why: their σ (3,)
-    must be ten times below the loose prior's and CHART_RATIO times below the chart's own."""
+    """The anomalies of ``estimate`` (values and σ (3,)) not to be taken, and why: the data must
+    fix one ten times better than the loose prior and CHART_RATIO times better than the chart's
+    own σ, and find it SIGNIFICANT σ away from the chart (else the chart, which the data do not
+    contradict, is kept: an anomaly is not invented, and its noise costs nothing)."""
     bar = OBSERVED_RATIO * ANOMALY_PRIOR_SIGMA
     if chart_sigma is not None:
         bar = np.minimum(bar, np.asarray(chart_sigma, float) / CHART_RATIO)
@@ -228,11 +244,14 @@ def unseen_anomalies(estimate: tuple[str, ...], sigma: Array,
             out[n] = (f"the motion fixes it no better than the chart (σ {_in_units(c, sigma[c])} "
                       f"against the chart's {_in_units(c, bar[c] * CHART_RATIO)})"
                       if chart_sigma is not None else "the motion does not show it")
+        elif abs(values[c]) < SIGNIFICANT * sigma[c]:
+            out[n] = (f"consistent with the chart ({_in_units(c, values[c], '+')} ± "
+                      f"{_in_units(c, sigma[c])}): the chart is kept")
     return out
 
 
-def _in_units(col: int, value: float) -> str:
-    return f"{100.0 * value:.2f} %" if col == 2 else f"{np.degrees(value):.3f}°"
+def _in_units(col: int, value: float, sign: str = "") -> str:
+    return f"{100.0 * value:{sign}.2f} %" if col == 2 else f"{np.degrees(value):{sign}.3f}°"
 
 
 def combine(anomalies: list[FieldAnomaly]) -> FieldAnomaly:
@@ -325,4 +344,5 @@ def measured_field(body_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike
 
 
 __all__ = ["ANOMALY_TERMS", "FieldAnomaly", "JointFit", "MeasuredField", "TERMS", "anomaly_result",
-           "combine", "estimable_anomalies", "fit_joint", "measured_field", "unseen_anomalies"]
+           "combine", "estimable_anomalies", "fit_joint", "measured_field", "unseen_anomalies",
+           "vehicle_model"]

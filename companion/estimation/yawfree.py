@@ -214,7 +214,7 @@ def fit_yaw_free_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayL
                      int(np.count_nonzero(~keep)), prior)
     alpha, sigma = np.zeros(3), np.full(3, np.nan)
     alpha[cols], sigma[cols] = sol.x[12:], np.sqrt(np.diag(cov_p)[12:])
-    unseen = unseen_anomalies(estimate, sigma, chart_sigma)
+    unseen = unseen_anomalies(estimate, alpha, sigma, chart_sigma)
     if unseen:
         return fit_yaw_free_joint(raw_mG, roll_rad, pitch_rad, field_ned_mG, start=start,
                                   noise_mG=noise_mG, prior=prior, known_scale=known_scale,
