@@ -344,31 +344,40 @@ def test_live_estimates_and_compensates_the_lag(tmp_path):
     assert result.collector.lag_s == pytest.approx(0.08, abs=0.01)
 
 
+def feed(collector, sim, until_s: float, rate_hz: float, after_flush=lambda: None) -> list:
+    """The simulator's packets, parsed as the link does, into the collector directly (no
+    sockets); a flush every 5 simulated s. Returns the headings it gave."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from sitl.server import request_logging_rates
+
+    request_logging_rates(sim, rate_hz, 5.0)
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    headings = []
+    while sim.elapsed_s < until_s:
+        packets = sim.advance(5.0)
+        for (t_us, _), msg in zip(packets, parser.parse_buffer(b"".join(p for _, p in packets))):
+            msg._timestamp = t_us * 1e-6
+            headings += collector.add(msg)
+        collector.flush()
+        after_flush()
+    return headings
+
+
 def test_the_collectors_buffer_stays_bounded_gps_included():
     """GPS_RAW_INT carries no boot time: it was kept at every flush, so eight hours at sea grew
     the buffer (and each flush's work) without end. After many flushes only the context is
     left, GPS fixes as well."""
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
     from companion.live import Collector
     from companion.pipeline import Settings
-    from sitl.server import request_logging_rates
 
     sim = sitl.Simulator(sitl.load_scenario("moderate_turn"), seed=1)
-    request_logging_rates(sim, 50.0, 5.0)
-    parser = mavlink2.MAVLink(None)
-    parser.robust_parsing = True
     collector = Collector(Settings(), source=(1, 1))
     collector.set_params(sim.params.snapshot())
     sizes = []
-    while sim.elapsed_s < 240.0:
-        packets = sim.advance(5.0)
-        for (t_us, _), msg in zip(packets, parser.parse_buffer(b"".join(p for _, p in packets))):
-            msg._timestamp = t_us * 1e-6
-            collector.add(msg)
-        collector.flush()
-        sizes.append((len(collector._pending),
-                      sum(m.get_type() == "GPS_RAW_INT" for m in collector._pending)))
+    feed(collector, sim, 240.0, 50.0, lambda: sizes.append((
+        len(collector._pending), sum(m.get_type() == "GPS_RAW_INT" for m in collector._pending))))
     assert sum(len(r) for r in collector.reservoirs.values()) > 2 * 4000  # it did collect
     assert max(n for n, _ in sizes[4:]) <= 1.2 * min(n for n, _ in sizes[4:])  # flat
     assert max(g for _, g in sizes) <= 20  # 5 Hz GPS: the seconds of context, not minutes
@@ -378,26 +387,14 @@ def test_a_compass_whose_correction_was_only_partly_read_is_left_out():
     """A lossy link swallowed COMPASS_DIA2_Y: compass 2 cannot be undone, so it is left alone
     (it used to raise 'DIA/ODI matrix is singular' out of Collector.add and end the service);
     compass 1 goes on."""
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
     from companion.live import Collector
     from companion.pipeline import Settings
-    from sitl.server import request_logging_rates
 
     sim = sitl.Simulator(sitl.load_scenario("existing_calibration"), seed=1)
-    request_logging_rates(sim, 20.0, 5.0)
-    parser = mavlink2.MAVLink(None)
-    parser.robust_parsing = True
     collector = Collector(Settings(), source=(1, 1))
     params = {k: v for k, v in sim.params.snapshot().items() if k != "COMPASS_DIA2_Y"}
     collector.set_params(params)
     assert collector.unusable == {2: ("COMPASS_DIA2_Y",)}
-    headings = []
-    while sim.elapsed_s < 30.0:
-        packets = sim.advance(5.0)
-        for (t_us, _), msg in zip(packets, parser.parse_buffer(b"".join(p for _, p in packets))):
-            msg._timestamp = t_us * 1e-6
-            headings += collector.add(msg)
-        collector.flush()
+    headings = feed(collector, sim, 30.0, 20.0)
     assert {h.index for h in headings} == {1, 3}
     assert 2 not in collector.reservoirs and len(collector.reservoirs[1]) > 400
