@@ -105,33 +105,38 @@ async def push_at_sea(scenario: str, backups: Path, speedup: float = 40.0) -> di
             await task
     wall = time.perf_counter() - t0
     truth, cal = sim.truth(), result.calibration
-    local = evaluate.local_field_ned_mG(truth)
-    mag, true = [], []
+    vehicle, own = [], []
     for r in cal.compasses:
         o = r.observability
         kw = {"max_roll_deg": max(abs(v) for v in o.roll_range_deg),
               "max_pitch_deg": max(abs(v) for v in o.pitch_range_deg),
               "attitude_bias_deg": evaluate.attitude_bias_deg(truth)}
+        # the vehicle with what was pushed, turned true with its own (the chart's) declination
         read = evaluate.vehicle_reader(truth, r.index, sim.params.snapshot())
-        mag.append(evaluate.rms(evaluate.heading_error_deg(read, local, **kw)))
-        decl = float(np.median(r.declination_deg))  # what the companion turns true with
-        true.append(evaluate.rms(evaluate.true_heading_error_deg(read, truth, decl, **kw)))
+        vehicle.append(evaluate.rms(evaluate.true_heading_error_deg(
+            read, truth, cal.earth_field.declination_deg, **kw)))
+        # the companion's own heading (HDT, MQTT): its model, its local declination
+        ship, _ = evaluate.truth_model(truth, r.index)
+        mine = (lambda b, f=r.fit.model, t=ship: f.correct(t.distort(b)))
+        own.append(evaluate.rms(evaluate.true_heading_error_deg(
+            mine, truth, float(np.median(r.declination_deg)), **kw)))
     return {"state": result.state.value, "reference": cal.reference.yaw_source,
             "predicted": max(r.observability.predicted_heading_error_deg for r in cal.compasses),
-            "mag": mag, "true": true, "sim_s": sim.elapsed_s, "wall_s": wall}
+            "vehicle": vehicle, "own": own, "sim_s": sim.elapsed_s, "wall_s": wall}
 
 
 def push_rows() -> list[str]:
     import tempfile
 
-    rows = ["| scenario | reference | state | sim s at push | predicted ° | magnetic RMS after ° "
-            "(c1 / c2) | true RMS after ° | wall s |", "|---|---|---|---|---|---|---|---|"]
+    rows = ["| scenario | reference | state | sim s at push | predicted ° | vehicle true heading "
+            "RMS after ° (c1 / c2) | companion true heading RMS ° | wall s |",
+            "|---|---|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory() as d:
         for name in PUSH_SCENARIOS:
             r = asyncio.run(push_at_sea(name, Path(d) / name))
             rows.append(f"| {name} | {r['reference']} | {r['state']} | {r['sim_s']:.0f} | "
-                        f"{r['predicted']:.3f} | {' / '.join(f'{v:.3f}' for v in r['mag'])} | "
-                        f"{' / '.join(f'{v:.3f}' for v in r['true'])} | {r['wall_s']:.0f} |")
+                        f"{r['predicted']:.3f} | {' / '.join(f'{v:.3f}' for v in r['vehicle'])} | "
+                        f"{' / '.join(f'{v:.3f}' for v in r['own'])} | {r['wall_s']:.0f} |")
     return rows
 
 
@@ -144,7 +149,9 @@ def main(seconds: float = 12.0) -> list[str]:
                     f"{r['cpu_percent']:.1f} | {r['latency_median_us']:.0f} | "
                     f"{r['latency_p99_us']:.0f} |")
     rows += ["", "Live push at sea (40× speed-up, push at ≤ 0.05° predicted after a full turn; "
-             "scored on the truth after the reboot, independent headings and tilts seen):", "",
+             "scored on the truth after the reboot, independent headings and tilts seen; the "
+             "vehicle turns true with its chart declination, the companion with the local "
+             "one):", "",
              *push_rows()]
     print("\n".join(rows))
     return rows
