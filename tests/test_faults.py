@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 import tracemalloc
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Awaitable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
@@ -38,6 +38,7 @@ from sitl.cli import main as sitl_main
 from sitl.cli import parse_config
 from sitl.faults import MAX_HOLD_S, LinkFaults, Outages, PacketFaults
 from sitl.scenario import CONFIG_DIR, FaultConfig, ScenarioError, faults_from_dict
+from helpers.waiting import until
 
 T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,15 +53,6 @@ def run(coro: Awaitable[T], timeout_s: float = 45.0) -> T:
         async with asyncio.timeout(timeout_s):
             return await coro
     return asyncio.run(bounded())
-
-
-async def until(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while not predicate():
-        if loop.time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.002)
 
 
 def free_port(kind: int) -> int:

@@ -38,6 +38,7 @@ from companion.link import (
 from sitl.autopilot import Simulator
 from sitl.scenario import load_scenario
 from sitl.server import BackgroundServer
+from helpers.waiting import until
 
 T = TypeVar("T")
 SPEEDUP = 20.0  # simulated seconds per wall second: heartbeats every 50 ms
@@ -80,15 +81,6 @@ def run(coro: Awaitable[T], timeout_s: float = 25.0) -> T:
         async with asyncio.timeout(timeout_s):
             return await coro
     return asyncio.run(bounded())
-
-
-async def until(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while not predicate():
-        if loop.time() > deadline:
-            raise AssertionError(f"timed out waiting for {what or predicate}")
-        await asyncio.sleep(0.01)
 
 
 def split_frames(buf: bytearray) -> list[bytes]:

@@ -141,13 +141,15 @@ def test_bin_that_is_not_dataflash(tmp_path: Path) -> None:
         read_log(tmp_path / "noise.bin")
 
 
+@pytest.mark.parametrize("reader", ["fast", "pymavlink"])
 @pytest.mark.parametrize("seed", range(4))
-def test_garbage_after_a_dataflash_header_raises_log_error_only(tmp_path: Path, seed: int) -> None:
+def test_garbage_after_a_dataflash_header_raises_log_error_only(tmp_path: Path, seed: int,
+                                                               reader: str) -> None:
     rng = random.Random(seed)
     path = tmp_path / "junk.bin"
     path.write_bytes(b"\xa3\x95\x80" + bytes(rng.randrange(256) for _ in range(3000)))
     with pytest.raises(LogError) as err:
-        read_log(path)
+        read_log(path, reader=reader)
     assert "\n" not in str(err.value)
 
 

@@ -245,14 +245,6 @@ def test_resync_reads_on_past_an_undefined_type(tmp_path: Path) -> None:
     assert sum(stopped.counts.values()) < sum(on.counts.values())
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_garbage_after_a_header_raises_log_error_only(tmp_path: Path, seed: int) -> None:
-    rng = random.Random(seed)
-    path = tmp_path / "junk.bin"
-    path.write_bytes(b"\xa3\x95\x80" + bytes(rng.randrange(256) for _ in range(3000)))
-    with pytest.raises(LogError) as err:
-        fastbin.read_dataflash_fast(path)
-    assert "\n" not in str(err.value)
 
 
 def test_errors_are_dfreaders(tmp_path: Path) -> None:
