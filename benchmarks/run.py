@@ -46,27 +46,37 @@ def simulator() -> list[str]:
 
 
 def replay_hour() -> list[str]:
+    """``companion replay`` of one-hour 50 Hz tlogs as a user runs it: with a trusted heading
+    (dual-antenna GPS yaw) and with the EKF's compass-derived yaw (ArduPilot's default: the
+    yaw-free solve)."""
     import sitl
 
-    with tempfile.TemporaryDirectory() as d:
-        tlog = Path(d) / "hour.tlog"
-        t0 = time.perf_counter()
-        sitl.generate_tlog("moderate_turn", tlog, 3600.0, seed=1, rate_hz=50.0)
-        gen = time.perf_counter() - t0
-        size_mb = tlog.stat().st_size / 1e6
-        t0 = time.perf_counter()
-        code = ("import resource, sys; from companion.cli import main; "
-                f"rc = main(['replay', {str(tlog)!r}, '--out', {str(Path(d) / 'out')!r}, '-q']); "
-                "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
-        run = subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT,
-                             capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        peak_mb = int(run.stdout.strip().splitlines()[-1]) / 1024  # this process alone
-    return ["| what | figure |", "|---|---|",
-            f"| one-hour 50 Hz tlog (moderate_turn, 2 compasses) | {size_mb:.0f} MB, "
-            f"generated in {gen:.1f} s |",
-            f"| `companion replay` of it, wall time (process start included) | {wall:.1f} s |",
-            f"| peak memory of that replay (max RSS) | {peak_mb:.0f} MB |"]
+    rows = ["| one-hour 50 Hz tlog (2 compasses) | size | generated in | `companion replay` wall "
+            "time (process start included), best of 3 | peak memory (max RSS) |",
+            "|---|---|---|---|---|"]
+    for scenario, what in (("moderate_turn", "GPS yaw reference"),
+                           ("moderate_compass_yaw", "compass-derived yaw: yaw-free")):
+        with tempfile.TemporaryDirectory() as d:
+            tlog = Path(d) / "hour.tlog"
+            t0 = time.perf_counter()
+            sitl.generate_tlog(scenario, tlog, 3600.0, seed=1, rate_hz=50.0)
+            gen = time.perf_counter() - t0
+            size_mb = tlog.stat().st_size / 1e6
+            code = ("import resource, sys; from companion.cli import main; "
+                    f"rc = main(['replay', {str(tlog)!r}, '--out', {str(Path(d) / 'out')!r}, "
+                    "'-q']); print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); "
+                    "sys.exit(rc)")
+            walls, peaks = [], []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                run = subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT,
+                                     capture_output=True, text=True)
+                walls.append(time.perf_counter() - t0)
+                peaks.append(int(run.stdout.strip().splitlines()[-1]) / 1024)  # this process
+        rows.append(f"| {scenario} ({what}) | {size_mb:.0f} MB | {gen:.1f} s | "
+                    f"{min(walls):.2f} s (all: {', '.join(f'{w:.2f}' for w in walls)}) | "
+                    f"{max(peaks):.0f} MB |")
+    return rows
 
 
 def solver() -> list[str]:

@@ -8,3 +8,11 @@ Frames and units, fixed once for the whole package:
 """
 
 __version__ = "0.1.0"
+
+import os as _os
+
+# numpy's OpenBLAS would start a thread per core for every small product (our matrices are
+# (10, N) at most) and spin them, fighting the compasses' own threads (pipeline.per_compass)
+# for the same cores: a one-hour replay took 1.4 s to calibrate with it, 1.05 s without.
+# Before numpy is first imported; a user's own setting stands.
+_os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

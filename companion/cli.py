@@ -201,7 +201,8 @@ def run_replay(cfg: ReplayConfig) -> int:
     from companion.pipeline import calibrate
     from companion.sources.read import read_log
 
-    with _progress(not cfg.quiet) as step:
+    # the plot's child first: it imports matplotlib while this reads, before the spinner's thread
+    with report.PlotChild() as plot, _progress(not cfg.quiet) as step:
         step(f"reading {cfg.log_path}")
         data = read_log(cfg.log_path)
         gyro = None
@@ -212,7 +213,7 @@ def run_replay(cfg: ReplayConfig) -> int:
         step(f"calibrating {sum(len(m.t_s) for m in data.mags)} magnetometer samples")
         cal = calibrate(data, cfg.settings, gyrocompass=gyro)
         step("writing reports")
-        paths = report.write_reports(cal, cfg.out_dir, str(cfg.log_path), in_children=True)
+        paths = report.write_reports(cal, cfg.out_dir, str(cfg.log_path), plot=plot)
     if not cfg.quiet:
         print(report.summary(cal, paths))
     return EXIT_OK if cal.status == "ok" else EXIT_INSUFFICIENT

@@ -40,15 +40,27 @@ def dcm_to_euler(c: ArrayLike) -> tuple[Array, Array, Array]:
 
 
 def earth_to_body(field_ned: ArrayLike, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> Array:
-    """Rotate an earth-frame vector (N, 3) or (3,) into the body (FRD): ``C.T @ v``."""
-    c = euler_to_dcm(roll, pitch, yaw)
-    return np.einsum("...ji,...j->...i", c, np.asarray(field_ned, dtype=float))
+    """Rotate an earth-frame vector (N, 3) or (3,) into the body (FRD): ``C.T @ v``, i.e.
+    ``Rx(roll).T @ Ry(pitch).T @ Rz(yaw).T @ v``, one axis at a time (no (N, 3, 3) built)."""
+    v = np.asarray(field_ned, dtype=float)
+    r, p, y = (np.asarray(a, dtype=float) for a in (roll, pitch, yaw))
+    cy, sy = np.cos(y), np.sin(y)
+    u0, u1 = cy * v[..., 0] + sy * v[..., 1], cy * v[..., 1] - sy * v[..., 0]  # Rz.T
+    cp, sp = np.cos(p), np.sin(p)
+    w0, w2 = cp * u0 - sp * v[..., 2], sp * u0 + cp * v[..., 2]  # Ry.T
+    cr, sr = np.cos(r), np.sin(r)
+    return np.stack(np.broadcast_arrays(w0, cr * u1 + sr * w2, cr * w2 - sr * u1), axis=-1)
 
 
 def level(field_body: ArrayLike, roll: ArrayLike, pitch: ArrayLike) -> Array:
     """Body vector (N, 3) rotated into the heading frame (yaw left out): ``Ry(p) @ Rx(r) @ v``."""
-    c = euler_to_dcm(roll, pitch, np.zeros_like(np.asarray(roll, dtype=float)))
-    return np.einsum("...ij,...j->...i", c, np.asarray(field_body, dtype=float))
+    v = np.asarray(field_body, dtype=float)
+    r, p = (np.asarray(a, dtype=float) for a in (roll, pitch))
+    cr, sr = np.cos(r), np.sin(r)
+    x1, x2 = cr * v[..., 1] - sr * v[..., 2], sr * v[..., 1] + cr * v[..., 2]  # Rx
+    cp, sp = np.cos(p), np.sin(p)
+    return np.stack(np.broadcast_arrays(cp * v[..., 0] + sp * x2, x1,
+                                        cp * x2 - sp * v[..., 0]), axis=-1)  # Ry
 
 
 def heading(field_body: ArrayLike, roll: ArrayLike, pitch: ArrayLike) -> Array:

@@ -24,7 +24,8 @@ from companion.estimation.localfield import (ANOMALY_TERMS, FieldAnomaly, Measur
                                              estimable_anomalies, fit_joint, measured_field,
                                              vehicle_model)
 from companion.estimation.yawfree import fit_yaw_free, fit_yaw_free_joint
-from companion.samples import CompassSamples, ParamTimeline, YawTrack, align, with_lag
+from companion.samples import (CompassSamples, ParamTimeline, YawTrack, align, thinned,
+                               with_lag)
 from companion.sources import LogData, LogError, MagStream
 
 Array = NDArray[np.float64]
@@ -249,18 +250,24 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
     return CompassFit(s, fit, obs, budget, mean_field, anomaly)
 
 
-def realise(cf: CompassFit, current: dict[str, float], settings: Settings,
-            measured: bool = True, chart_declination_sigma_deg: float = float("nan")
-            ) -> CompassResult:
-    """ArduPilot parameters, deviation coefficients, card, headings and measured field of a
-    fitted compass; ``chart_declination_sigma_deg``: the field model's own (WMM error model)."""
+def parameters(cf: CompassFit, current: dict[str, float], settings: Settings
+               ) -> ardupilot.ParamSolution:
+    """The ArduPilot parameters of a fitted compass, given the others' (``current``).
+    ArduPilot adds its own (chart) declination: what it gets is referred to the chart."""
+    return ardupilot.split_params(vehicle_model(cf.fit.model, cf.anomaly.declination_deg),
+                                  cf.samples.index, current, cf.field_ned_mG,
+                                  settings.max_dropped_rotation_deg)
+
+
+def realise(cf: CompassFit, current: dict[str, float], solution: ardupilot.ParamSolution,
+            settings: Settings, measured: bool = True,
+            chart_declination_sigma_deg: float = float("nan")) -> CompassResult:
+    """Deviation coefficients, card, headings and measured field of a fitted compass with its
+    parameters ``solution`` (chosen while the others' were ``current``);
+    ``chart_declination_sigma_deg``: the field model's own (WMM error model)."""
     s, fit, field_ned = cf.samples, cf.fit, cf.field_ned_mG
     h_mG, z_mG = float(np.hypot(field_ned[0], field_ned[1])), float(field_ned[2])
     roll, pitch = s.roll_rad, s.pitch_rad
-    # ArduPilot adds its own (chart) declination: what it gets is referred to the chart
-    solution = ardupilot.split_params(vehicle_model(fit.model, cf.anomaly.declination_deg),
-                                      s.index, current, field_ned,
-                                      settings.max_dropped_rotation_deg)
     coef = model.deviation_coefficients(fit.model, h_mG, z_mG)
 
     decl = np.degrees(np.arctan2(s.field_ned_mG[:, 1], s.field_ned_mG[:, 0]))
@@ -306,14 +313,15 @@ def realise_all(fits: list[CompassFit], current: dict[str, float], settings: Set
                 measured: bool = True, chart_declination_sigma_deg: float = float("nan")
                 ) -> list[CompassResult]:
     """Parameters for every compass; ArduPilot has two custom rotations, so the compasses whose
-    soft-iron rotation costs most heading get them first."""
+    soft-iron rotation costs most heading get them first. Then the rest, side by side."""
     planned = dict(current)
-    results = {}
+    plans = {}
     for cf in sorted(fits, key=lambda f: -f.rotation_cost_deg):
-        r = realise(cf, planned, settings, measured, chart_declination_sigma_deg)
-        planned.update(r.solution.params)
-        results[cf.samples.index] = r
-    return [results[cf.samples.index] for cf in fits]
+        solution = parameters(cf, planned, settings)
+        plans[cf.samples.index] = (dict(planned), solution)
+        planned.update(solution.params)
+    return per_compass(lambda cf: realise(cf, *plans[cf.samples.index], settings, measured,
+                                          chart_declination_sigma_deg), fits)
 
 
 def calibrate_samples(samples: list[CompassSamples], params: dict[str, float],
@@ -369,17 +377,13 @@ def lag_of(s: CompassSamples, vertical_only: bool = False) -> LagEstimate:
     """Lag of a compass behind the attitude, from a fit against the attitude as it is, by the
     whole field — or, with ``vertical_only`` (no trusted yaw: the EKF's pull on the yaw moves
     with the rolling), from a yaw-free fit by the vertical alone."""
-    k = max(1, len(s) // LAG_SAMPLES)  # thinned evenly: central differences still see the roll
-    t, boot = s.t_s[::k], s.boot[::k]
-    earth_body = frames.earth_to_body(s.field_ned_mG[::k], s.roll_rad[::k], s.pitch_rad[::k],
-                                      s.yaw_rad[::k])
-    fit = fit_poisson(earth_body, s.raw_mG[::k])
+    earth_body = frames.earth_to_body(s.field_ned_mG, s.roll_rad, s.pitch_rad, s.yaw_rad)
+    fit = fit_poisson(earth_body, s.raw_mG)
     if vertical_only:  # the circular fit is a start, not a model: its F learnt the yaw's pull
-        free = fit_yaw_free(s.raw_mG[::k], s.roll_rad[::k], s.pitch_rad[::k], s.field_ned_mG[::k],
-                            start=fit.model)
-        return estimate_lag_vertical(t, boot, s.roll_rad[::k], s.pitch_rad[::k], s.raw_mG[::k],
-                                     free.model, s.field_ned_mG[::k, 2], free.weights)
-    return estimate_lag(t, boot, earth_body, s.raw_mG[::k], fit.model, fit.weights)
+        free = fit_yaw_free(s.raw_mG, s.roll_rad, s.pitch_rad, s.field_ned_mG, start=fit.model)
+        return estimate_lag_vertical(s.t_s, s.boot, s.roll_rad, s.pitch_rad, s.raw_mG,
+                                     free.model, s.field_ned_mG[:, 2], free.weights)
+    return estimate_lag(s.t_s, s.boot, earth_body, s.raw_mG, fit.model, fit.weights)
 
 
 def gps_yaw_track(log: LogData) -> YawTrack | None:
@@ -421,14 +425,16 @@ def calibrate(log: LogData, settings: Settings = Settings(),
         if settings.lag_s is not None:
             return replace(aligned(mag, settings.lag_s), lag=LagEstimate(settings.lag_s, 0.0, 0))
         s0 = aligned(mag, 0.0)
-        s, lag = s0, LagEstimate(0.0, 0.0, 0)
+        few = thinned(s0, LAG_SAMPLES)  # evenly: central differences still see the roll
+        s, lag = few, LagEstimate(0.0, 0.0, 0)
         for _ in range(4):  # the estimate is a linearisation: a few passes settle it
             step = lag_of(s, vertical_only=not reference.measured)
             if abs(step.lag_s) < max(2.0 * step.sigma_s, LAG_MIN_S):
                 break
             lag = LagEstimate(lag.lag_s + step.lag_s, step.sigma_s, step.samples)
-            s = with_lag(log, s0, lag.lag_s, settings.max_gap_s, track)
-        return replace(s, lag=lag)
+            s = with_lag(log, few, lag.lag_s, settings.max_gap_s, track)
+        return replace(with_lag(log, s0, lag.lag_s, settings.max_gap_s, track)
+                       if lag.lag_s else s0, lag=lag)
 
     samples = per_compass(lagged, mags)
     year = settings.decimal_year if settings.decimal_year is not None else geomag.decimal_year(

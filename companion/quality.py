@@ -106,9 +106,18 @@ MAG_REASONS = ("non_finite", "time_backwards", "saturated", "frozen", "reboot_se
 
 # --- building blocks -------------------------------------------------------------------------
 
+def rows_by_value(values: IntArray) -> list[tuple[int, slice | Mask]]:
+    """(value, its rows) for each distinct value (a boot number, say), ascending; the rows are
+    every row (a slice, no copy) in the usual case of one value (a stream from one boot)."""
+    values = np.asarray(values)
+    if len(values) and bool(np.all(values == values[0])):
+        return [(int(values[0]), slice(None))]
+    return [(int(v), values == v) for v in np.unique(values)]
+
+
 def _segments(boot: IntArray) -> list[NDArray[np.intp]]:
     """Row indices of each boot segment, in stream order."""
-    return [np.flatnonzero(boot == b) for b in np.unique(boot)]
+    return [np.arange(len(boot))[rows] for _, rows in rows_by_value(boot)]
 
 
 def _longest_ordered(t: Array) -> Mask:
@@ -253,8 +262,8 @@ def boot_resets(att_t_s: Array, att_boot: IntArray) -> tuple[dict[int, float], i
     t, boot = np.asarray(att_t_s, dtype=np.float64), np.asarray(att_boot)
     resets: dict[int, float] = {}
     glitches, end_s = 0, None  # end of the last real segment
-    for b in np.unique(boot):
-        tb = t[boot == b]
+    for b, rows in rows_by_value(boot):
+        tb = t[rows]
         if len(tb) < EDGE_SAMPLES:
             glitches += 1
             continue

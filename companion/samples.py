@@ -79,10 +79,10 @@ def interpolate(t_src: Array, boot_src: NDArray[np.int64], values: Array, t: Arr
     is valid only if the two neighbours it falls between are at most ``max_gap_s`` apart."""
     out = np.full((len(t), values.shape[1]), np.nan)
     ok = np.zeros(len(t), dtype=bool)
-    for b in np.unique(boot):
-        src = boot_src == b
-        dst = boot == b
-        ts, vs = t_src[src], values[src]
+    src_rows = dict(quality.rows_by_value(boot_src))
+    for b, dst in quality.rows_by_value(boot):
+        src = src_rows.get(b)
+        ts, vs = (t_src[src], values[src]) if src is not None else (t_src[:0], values[:0])
         if len(ts) < 2:
             continue
         td = t[dst]
@@ -100,47 +100,62 @@ def crosses(t_src: Array, boot_src: NDArray[np.int64], breaks: NDArray[np.bool_]
     """Whether each time ``t`` falls in a step of the source (from row m to the next row of
     its boot) that ``breaks`` (M,) marks."""
     out = np.zeros(len(t), dtype=bool)
-    for b in np.unique(boot):
-        src = np.flatnonzero(boot_src == b)
-        dst = boot == b
-        if len(src) < 2:
+    src_rows = dict(quality.rows_by_value(boot_src))
+    for b, dst in quality.rows_by_value(boot):
+        src = src_rows.get(b)
+        ts = t_src[src] if src is not None else t_src[:0]
+        if len(ts) < 2:
             continue
-        hi = np.clip(np.searchsorted(t_src[src], t[dst], side="right"), 1, len(src) - 1)
+        hi = np.clip(np.searchsorted(ts, t[dst], side="right"), 1, len(ts) - 1)
         out[dst] = breaks[src][hi - 1]
     return out
 
 
-_ATTITUDE_QUALITY: "weakref.WeakKeyDictionary[AttitudeStream, quality.AttitudeQuality]" = \
-    weakref.WeakKeyDictionary()
+@dataclass(frozen=True, eq=False)
+class _Attitude:
+    """An attitude stream ready to interpolate: its :func:`quality.attitude_quality`, and the
+    rows it keeps with the yaw unwrapped per boot."""
+
+    quality: quality.AttitudeQuality
+    t_s: Array
+    boot: NDArray[np.int64]
+    rpy_rad: Array  # (M, 3)
+    jump_after: NDArray[np.bool_]
+
+
+_ATTITUDE: "weakref.WeakKeyDictionary[AttitudeStream, _Attitude]" = weakref.WeakKeyDictionary()
+
+
+def _attitude(att: AttitudeStream) -> _Attitude:
+    """Once per stream: every compass and every pass of the lag estimate aligns against the
+    same attitude."""
+    ready = _ATTITUDE.get(att)
+    if ready is None:
+        aq = quality.attitude_quality(att.t_s, att.boot, att.roll_rad, att.pitch_rad, att.yaw_rad)
+        k = aq.keep
+        boot, yaw = att.boot[k], att.yaw_rad[k].copy()
+        for _, rows in quality.rows_by_value(boot):
+            yaw[rows] = np.unwrap(yaw[rows])
+        ready = _Attitude(aq, att.t_s[k], boot,
+                          np.stack([att.roll_rad[k], att.pitch_rad[k], yaw], axis=1),
+                          aq.jump_after[k])
+        _ATTITUDE[att] = ready
+    return ready
 
 
 def attitude_quality(att: AttitudeStream) -> quality.AttitudeQuality:
-    """:func:`quality.attitude_quality` of a stream, once per stream (every compass and every
-    pass of the lag estimate aligns against the same attitude)."""
-    aq = _ATTITUDE_QUALITY.get(att)
-    if aq is None:
-        aq = quality.attitude_quality(att.t_s, att.boot, att.roll_rad, att.pitch_rad, att.yaw_rad)
-        _ATTITUDE_QUALITY[att] = aq
-    return aq
+    """:func:`quality.attitude_quality` of a stream, once per stream."""
+    return _attitude(att).quality
 
 
 def attitude_at(att: AttitudeStream, t: Array, boot: NDArray[np.int64], max_gap_s: float,
-                lag_s: float = 0.0, aq: quality.AttitudeQuality | None = None
-                ) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
+                lag_s: float = 0.0) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
     """(roll, pitch, yaw unwrapped) (N, 3) rad at the mag times minus ``lag_s``, validity,
     and which fell across an attitude jump (not valid either). Rows that
     :func:`quality.attitude_quality` rejects (non-finite, out of time order) are left out."""
-    if aq is None:
-        aq = attitude_quality(att)
-    k = aq.keep
-    t_src, boot_src = att.t_s[k], att.boot[k]
-    yaw = att.yaw_rad[k].copy()
-    for b in np.unique(boot_src):
-        m = boot_src == b
-        yaw[m] = np.unwrap(yaw[m])
-    vals = np.stack([att.roll_rad[k], att.pitch_rad[k], yaw], axis=1)
-    out, ok = interpolate(t_src, boot_src, vals, t - lag_s, boot, max_gap_s)
-    jumped = ok & crosses(t_src, boot_src, aq.jump_after[k], t - lag_s, boot)
+    a = _attitude(att)
+    out, ok = interpolate(a.t_s, a.boot, a.rpy_rad, t - lag_s, boot, max_gap_s)
+    jumped = ok & crosses(a.t_s, a.boot, a.jump_after, t - lag_s, boot)
     return out, ok & ~jumped, jumped
 
 
@@ -205,15 +220,15 @@ def undo_correction(mag: MagStream, timeline: ParamTimeline) -> Array:
     snap_id = np.searchsorted(timeline.keys, keys, side="right") - 1
     final_o = ardupilot.CompassCorrection.from_params(mag.index, timeline.final).orientation
     raw = np.empty_like(mag.field_mG)
-    for b in np.unique(mag.boot):
-        in_boot = mag.boot == b
-        at_boot = timeline.at(float(keys[in_boot].min()))  # custom rotations: read at boot
-        for s in np.unique(snap_id[in_boot]):
-            rows = in_boot & (snap_id == s)
-            params = {k: v for k, v in timeline.snapshots[s].items() if not is_boot_param(k)}
-            params.update({k: v for k, v in at_boot.items() if is_boot_param(k)})
-            corr = ardupilot.CompassCorrection.from_params(mag.index, params)
-            raw[rows] = corr.undo(ardupilot.dequantise(mag.field_mG[rows])) @ final_o.T
+    boot_key = {b: float(keys[rows].min()) for b, rows in quality.rows_by_value(mag.boot)}
+    n = len(timeline.snapshots)
+    for group, rows in quality.rows_by_value(mag.boot * n + snap_id):  # (boot, snapshot)
+        b, s = divmod(group, n)
+        at_boot = timeline.at(boot_key[b])  # custom rotations: read at boot
+        params = {k: v for k, v in timeline.snapshots[s].items() if not is_boot_param(k)}
+        params.update({k: v for k, v in at_boot.items() if is_boot_param(k)})
+        corr = ardupilot.CompassCorrection.from_params(mag.index, params)
+        raw[rows] = corr.undo(ardupilot.dequantise(mag.field_mG[rows])) @ final_o.T
     return raw
 
 
@@ -236,9 +251,8 @@ def _track_at(track: "YawTrack", t: Array, boot: NDArray[np.int64]
               ) -> tuple[Array, NDArray[np.bool_]]:
     k = np.isfinite(track.yaw_rad) & quality.in_time_order(track.t_s, track.boot)
     t_src, boot_src, yaw = track.t_s[k], track.boot[k], track.yaw_rad[k].copy()
-    for b in np.unique(boot_src):
-        m = boot_src == b
-        yaw[m] = np.unwrap(yaw[m])
+    for _, rows in quality.rows_by_value(boot_src):
+        yaw[rows] = np.unwrap(yaw[rows])
     return interpolate(t_src, boot_src, yaw[:, None], t, boot, track.max_gap_s)
 
 
@@ -266,7 +280,7 @@ def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
         raise LogError(f"compass {mag.index}: no usable magnetometer sample ("
                        f"{quality.describe_mag(mq.quality)})")
     usable = mq.keep  # finite, in time order, not saturated, frozen or just after a reboot
-    att, ok, jumped = attitude_at(a, mag.t_s, mag.boot, max_gap_s, lag_s, aq)
+    att, ok, jumped = attitude_at(a, mag.t_s, mag.boot, max_gap_s, lag_s)
     rejected = {**mq.rejected, "attitude_jump": int(np.count_nonzero(usable & jumped)),
                 "attitude_gap": int(np.count_nonzero(usable & ~ok & ~jumped))}
     if yaw_track is not None:
@@ -315,8 +329,13 @@ def _concat(a: CompassSamples, b: CompassSamples) -> CompassSamples:
                    **{n: np.concatenate([getattr(a, n), getattr(b, n)]) for n in _ROWS})
 
 
-def _take(s: CompassSamples, keep: NDArray[np.bool_]) -> CompassSamples:
+def _take(s: CompassSamples, keep: NDArray[np.bool_] | slice) -> CompassSamples:
     return replace(s, **{n: getattr(s, n)[keep] for n in _ROWS})
+
+
+def thinned(s: CompassSamples, at_most: int) -> CompassSamples:
+    """Every k-th sample, evenly, so that about ``at_most`` remain (all if fewer)."""
+    return _take(s, slice(None, None, max(1, len(s) // at_most)))
 
 
 def spread_keep(cells: NDArray[np.int64], capacity: int) -> NDArray[np.bool_]:

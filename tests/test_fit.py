@@ -174,3 +174,54 @@ def test_yaw_free_on_a_level_hull_says_it_cannot_see_the_rotation():
     fit = fit_yaw_free(raw, roll, pitch, np.tile(NED, (len(roll), 1)))
     obs = observability(fit, NED, yaw, roll, pitch, limit_deg=1.0)
     assert obs.predicted_heading_error_deg > 1.0
+
+
+def test_yaw_free_jacobian_is_the_derivative_of_its_residuals():
+    from companion.estimation import yawfree
+
+    roll, pitch, yaw = motion(400, 20, 12, 5, 360)
+    _, raw = measure(roll, pitch, yaw)
+    ned = np.tile(NED, (len(roll), 1))
+    level = frames.euler_to_dcm(roll, pitch, np.zeros(len(roll)))
+    s = yawfree._Samples(np.ascontiguousarray(raw.T),
+                         np.ascontiguousarray(level.transpose(1, 2, 0)),
+                         ned[:, 2], np.hypot(ned[:, 0], ned[:, 1]))
+    g = np.linalg.inv(TRUTH.gain) + 0.02 * np.random.default_rng(3).standard_normal((3, 3))
+    p = np.concatenate([g.ravel(), TRUTH.hard_iron_mG + [5.0, -3.0, 2.0], [0.01, 0.02]])
+    _, jac = yawfree._evaluate(p, s, [1, 2], 0.5)
+    for i in range(len(p)):  # central differences, parameter by parameter
+        e = np.zeros(len(p))
+        e[i] = 1e-6 * max(1.0, abs(p[i]))
+        fd = (yawfree._evaluate(p + e, s, [1, 2], 0.5)[0]
+              - yawfree._evaluate(p - e, s, [1, 2], 0.5)[0]) / (2 * e[i])
+        assert np.max(np.abs(jac[i] - fd)) <= 1e-6 * np.max(np.abs(fd)), i
+
+
+def test_yaw_free_reaches_the_same_model_from_a_poor_start_with_terms_pinned():
+    from companion.estimation.fit import Prior
+    from companion.estimation.yawfree import fit_yaw_free
+
+    roll, pitch, yaw = motion(6000, 20, 20, 10, 360)
+    _, raw = measure(roll, pitch, yaw, att_noise_deg=0.05)
+    ned = np.tile(NED, (len(roll), 1))
+    prior = Prior.loose(PoissonModel(TRUTH.soft_iron_F * [[1, 1, 0], [1, 1, 1], [1, 1, 1]],
+                                     np.zeros(3))).pinning(["c"])  # c held at 0, not the truth's
+    poor = PoissonModel(TRUTH.soft_iron_F + [[0.3, -0.2, 0.5], [0.1, 0.2, -0.4], [0.0, 0.1, 0.2]],
+                        TRUTH.hard_iron_mG + [400.0, -250.0, 100.0])
+    near = fit_yaw_free(raw, roll, pitch, ned, start=TRUTH, prior=prior)
+    far = fit_yaw_free(raw, roll, pitch, ned, start=poor, prior=prior)
+    assert far.model.soft_iron_F == pytest.approx(near.model.soft_iron_F, abs=1e-5)
+    assert far.model.hard_iron_mG == pytest.approx(near.model.hard_iron_mG, abs=0.01)
+    held = np.linalg.inv(far.model.gain)[0, 2] - np.linalg.inv(prior.model.gain)[0, 2]
+    assert abs(held) < 1e-5  # the solve holds G = (I + F)⁻¹ there, F to first order
+    assert independent_rms_deg(far.model) < 0.3
+
+
+def test_yaw_free_rejects_spikes():
+    from companion.estimation.yawfree import fit_yaw_free
+
+    roll, pitch, yaw = motion(6000, 20, 20, 10, 360)
+    _, raw = measure(roll, pitch, yaw, att_noise_deg=0.05, spikes=0.01)
+    fit = fit_yaw_free(raw, roll, pitch, np.tile(NED, (len(roll), 1)))
+    assert 0.008 * len(raw) <= fit.outliers <= 0.012 * len(raw)
+    assert independent_rms_deg(fit.model) < 0.1

@@ -346,8 +346,8 @@ def test_flat_water_circling_recovers_the_hard_iron_and_keeps_the_rest(runs):
 
 
 def test_a_report_that_cannot_be_written_is_one_line_exit_2(runs, tmp_path, capsys):
-    """The plot and the table are written in forked children: their failure still reaches the
-    user as one line and exit 2."""
+    """The plot is drawn in a child forked before the log is read: its failure still reaches
+    the user as one line and exit 2, after the other reports are written."""
     _, out, _ = runs("moderate_turn")
     tlog = next(out.parent.glob("*.tlog"))
     bad = tmp_path / "out"

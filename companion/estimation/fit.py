@@ -139,10 +139,10 @@ class PoissonFit:
                 for name, v, p in zip(TERMS, sd, self.prior.sigma)}
 
 
-MAD_SAMPLES = 100_000  # the robust scale is estimated on at most this many residuals
+MAD_SAMPLES = 25_000  # the robust scale is estimated on at most this many residuals (±1 %)
 
 
-IRLS_SAMPLES = 200_000  # larger sets iterate on an even subsample, then refine on all
+IRLS_SAMPLES = 50_000  # larger sets iterate on an even subsample, then refine on all
 
 
 def _robust_sigma(res: Array, kept: NDArray[np.bool_]) -> Array:

@@ -49,7 +49,8 @@ CHART_RATIO = 4.0  # an anomaly is the data's when they fix it this much better 
 SIGNIFICANT = 3.0  # ... and find it this many σ away from the chart
 SCALE_PINNED = 1e-5  # σ of the trace of F when the user vouches for the magnetometer's gain
 ITERATIONS = 12  # Gauss-Newton passes at most (three or four suffice)
-CONVERGED = 1e-8  # rad (and fraction): a step this small ends the passes
+CONVERGED = 0.1  # a step of the anomalies under this fraction of their σ ends the passes
+# (Gauss-Newton converges quadratically: the next would be far below the noise)
 JOINT_SAMPLES = 40_000  # the passes run on at most this many samples, then one on all
 
 
@@ -87,19 +88,30 @@ def anomaly_result(values: Array, sigmas: Array, estimated: tuple[str, ...],
                         estimated, not_estimated)
 
 
-def _field_and_derivatives(chart_ned_mG: Array, values: Array) -> tuple[Array, Array]:
-    """Local field (N, 3) and its derivatives (N, 3, 3) by (δD, δI, ε), NED mG."""
-    d0 = np.arctan2(chart_ned_mG[:, 1], chart_ned_mG[:, 0])
-    i0 = np.arctan2(chart_ned_mG[:, 2], np.hypot(chart_ned_mG[:, 0], chart_ned_mG[:, 1]))
-    f0 = np.linalg.norm(chart_ned_mG, axis=1)
+def _chart_angles(chart_ned_mG: Array) -> Array:
+    """Declination, inclination (rad) and intensity (mG) of the chart field (N, 3): (3, N)."""
+    h = np.hypot(chart_ned_mG[:, 0], chart_ned_mG[:, 1])
+    return np.stack([np.arctan2(chart_ned_mG[:, 1], chart_ned_mG[:, 0]),
+                     np.arctan2(chart_ned_mG[:, 2], h), np.hypot(h, chart_ned_mG[:, 2])])
+
+
+def _field_and_derivatives(chart_angles: Array, values: Array, cols: list[int]) -> Array:
+    """Local field and its derivatives by the anomalies ``cols`` of (δD, δI, ε), NED mG, as
+    (1 + k, 3, N): the field first. ``chart_angles``: (3, N) of :func:`_chart_angles`."""
+    d0, i0, f0 = chart_angles
     dd, di, eps = values
-    d, i, f = d0 + dd, i0 + di, f0 * (1.0 + eps)
-    cd, sd, ci, si = np.cos(d), np.sin(d), np.cos(i), np.sin(i)
-    b = f[:, None] * np.stack([ci * cd, ci * sd, si], 1)
-    db_dd = f[:, None] * np.stack([-ci * sd, ci * cd, np.zeros_like(d)], 1)
-    db_di = f[:, None] * np.stack([-si * cd, -si * sd, ci], 1)
-    db_de = f0[:, None] * np.stack([ci * cd, ci * sd, si], 1)
-    return b, np.stack([db_dd, db_di, db_de], 2)
+    f = f0 * (1.0 + eps)
+    cd, sd, ci, si = np.cos(d0 + dd), np.sin(d0 + dd), np.cos(i0 + di), np.sin(i0 + di)
+    out = np.empty((1 + len(cols), 3, len(f0)))
+    out[0] = ci * cd * f, ci * sd * f, si * f
+    for n, c in enumerate(cols, 1):
+        if c == 0:  # ∂/∂δD
+            out[n] = -ci * sd * f, ci * cd * f, np.zeros_like(f)
+        elif c == 1:  # ∂/∂δI
+            out[n] = -si * cd * f, -si * sd * f, ci * f
+        else:  # ∂/∂ε
+            out[n] = out[0] / (1.0 + eps)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,93 +138,94 @@ def fit_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_
     roll, pitch, yaw = (np.asarray(a, dtype=float) for a in (roll_rad, pitch_rad, yaw_rad))
     chart = np.asarray(chart_ned_mG, dtype=float)
     robust = fit_poisson(frames.earth_to_body(chart, roll, pitch, yaw), raw, prior=prior)
-    if not estimate:
-        return JointFit(robust, anomaly_result(np.zeros(3), np.full(3, np.nan), (), not_estimated),
-                        robust.covariance)
     use = robust.weights > 0
-    cols = [ANOMALY_TERMS.index(n) for n in estimate]
-    k = len(cols)
-    r, ro, pi, ya, ch = raw[use], roll[use], pitch[use], yaw[use], chart[use]
-    w = robust.weights[use]
+    # samples as columns, as in (8): raw (3, N), C^T (3, 3, N) NED -> body (eq. 4-5, once:
+    # every pass rotates with it), the chart's angles (3, N), the weights (N,)
+    everything = (np.ascontiguousarray(raw[use].T),
+                  np.ascontiguousarray(frames.euler_to_dcm(roll[use], pitch[use], yaw[use])
+                                       .transpose(2, 1, 0)),
+                  _chart_angles(chart[use]), robust.weights[use])
     s_hat = robust.model.matrix.copy()  # (3, 4)
-    alpha = np.zeros(3)
     var = robust.sigma_mG ** 2
-    p_prec = np.zeros(12 + k)
-    p_mean = np.zeros(12 + k)
-    if prior is not None:
-        p_prec[:12] = 1.0 / prior.sigma ** 2
-        p_mean[:12] = prior.model.matrix.ravel()
-    p_prec[12:] = 1.0 / ANOMALY_PRIOR_SIGMA[cols] ** 2  # mean: the chart (no anomaly)
-    trace = np.zeros(12 + k)
+    alpha = np.zeros(3)
+    trace = np.zeros(12 + len(ANOMALY_TERMS))
     trace[[0, 5, 10]] = 1.0  # a + e + k
     scale_prec = 1.0 / SCALE_PINNED ** 2 if known_scale else 0.0
     trace_mean = float(np.trace(prior.model.soft_iron_F)) if prior is not None else 0.0
 
-    dcm = frames.euler_to_dcm(ro, pi, ya)  # body -> NED, once: every pass rotates with it
-    cov, res = np.zeros((12 + k, 12 + k)), np.zeros((0, 3))
-
-    def gauss_newton(sel: slice, thin: float) -> tuple[Array, Array, Array]:
-        """One step on the samples ``sel`` (each standing for ``thin``): (x, cov, residuals)."""
-        b, db = _field_and_derivatives(ch[sel], alpha)
-        fields = np.concatenate([b[:, :, None], db[:, :, cols]], axis=2)  # (N, 3, 1 + k)
-        rotated = np.einsum("nji,njc->nic", dcm[sel], fields)  # into the body: C^T (eq. 4-5)
-        t = rotated[:, :, 0]  # T_i, with the local field
-        kk = np.einsum("ij,njc->nic", np.eye(3) + s_hat[:, :3], rotated[:, :, 1:])  # (N, 3, k)
-        a = np.hstack([t, np.ones((len(t), 1))])  # (N, 4)
-        delta = r[sel] - t  # Δ (6)
-        ws = w[sel] * thin
-        info = np.zeros((12 + k, 12 + k))
-        rhs = np.zeros(12 + k)
-        for j in range(3):
-            aw = a * (ws / var[j])[:, None]
-            kw = kk[:, j, :] * (ws / var[j])[:, None]
+    def gauss_newton(samples: tuple[Array, ...], thin: float, cols: list[int]
+                     ) -> tuple[Array, Array, Array]:
+        """One step on ``samples`` (each standing for ``thin``): (x, cov, residuals (3, N))."""
+        r, c_t, angles, w = samples
+        k = len(cols)
+        fields = _field_and_derivatives(angles, alpha, cols)  # (1 + k, 3, N) NED
+        rotated = sum(c_t[:, j] * fields[:, None, j] for j in range(3))  # into the body
+        t = rotated[0]  # T_i (3, N), with the local field
+        kk = np.tensordot(np.eye(3) + s_hat[:, :3], rotated[1:], axes=(1, 1))  # K (3, k, N)
+        delta = r - t  # Δ (6)
+        # one Gram matrix of the rows [T; 1; K row 0; K row 1; K row 2] holds every block
+        rows = np.concatenate([t, np.ones((1, t.shape[1])), kk.reshape(3 * k, -1)])
+        rows_w = rows * (w * thin)
+        gram, cross = rows_w @ rows.T, rows_w @ delta.T  # (4 + 3k)², (4 + 3k, 3)
+        info, rhs = np.zeros((12 + k, 12 + k)), np.zeros(12 + k)
+        for j in range(3):  # per axis j the blocks of [S row j | δα], over its noise
+            own = [0, 1, 2, 3, *range(4 + j * k, 4 + (j + 1) * k)]
+            m = gram[np.ix_(own, own)] / var[j]
             sl = slice(4 * j, 4 * j + 4)
-            info[sl, sl] = aw.T @ a
-            info[sl, 12:] = aw.T @ kk[:, j, :]
-            info[12:, sl] = info[sl, 12:].T
-            info[12:, 12:] += kw.T @ kk[:, j, :]
-            rhs[sl] = aw.T @ delta[:, j]
-            rhs[12:] += kw.T @ delta[:, j]
+            info[sl, sl], info[sl, 12:], info[12:, sl] = m[:4, :4], m[:4, 4:], m[4:, :4]
+            info[12:, 12:] += m[4:, 4:]
+            rhs[sl], rhs[12:] = cross[own[:4], j] / var[j], rhs[12:] + cross[own[4:], j] / var[j]
         # priors: the Poisson terms at the current calibration, the anomalies at the chart
         # (unknowns: S itself and the step δα, so the anomaly prior pulls on α̂ + δα)
-        info += np.diag(p_prec) + scale_prec * np.outer(trace, trace)
-        rhs[:12] += p_prec[:12] * p_mean[:12]
+        p_prec = np.concatenate([np.zeros(12) if prior is None else 1.0 / prior.sigma ** 2,
+                                 1.0 / ANOMALY_PRIOR_SIGMA[cols] ** 2])
+        tr = trace[:12 + k]
+        info += np.diag(p_prec) + scale_prec * np.outer(tr, tr)
+        if prior is not None:
+            rhs[:12] += p_prec[:12] * prior.model.matrix.ravel()
         rhs[12:] -= p_prec[12:] * alpha[cols]
-        rhs += scale_prec * trace * trace_mean
+        rhs += scale_prec * tr * trace_mean
         cov = stable_inverse(info)
         x = cov @ rhs
-        res = delta - a @ x[:12].reshape(3, 4).T - np.einsum("nic,c->ni", kk, x[12:])
+        s = x[:12].reshape(3, 4)
+        res = delta - s[:, :3] @ t - s[:, 3:] - np.tensordot(x[12:], kk, axes=(0, 1))
         return x, cov, res
 
-    def advance(sel: slice, thin: float) -> bool:
-        """Take one step; has it settled?"""
-        nonlocal s_hat, var, cov, res
-        x, cov, res = gauss_newton(sel, thin)
+    def advance(samples: tuple[Array, ...], thin: float, cols: list[int]
+                ) -> tuple[bool, Array, Array]:
+        """Take one step: (settled?, covariance, residuals)."""
+        nonlocal s_hat, var
+        x, cov, res = gauss_newton(samples, thin, cols)
         s_hat = x[:12].reshape(3, 4)
         alpha[cols] += x[12:]
-        ws = w[sel]
-        var = np.maximum(np.einsum("ni,ni->i", res * ws[:, None], res) / max(ws.sum() - 4, 1),
-                         1e-6)
-        return bool(np.all(np.abs(x[12:]) < CONVERGED))
+        w = samples[3]
+        var = np.maximum(np.einsum("in,in->i", res * w, res) / max(w.sum() - 4, 1), 1e-6)
+        return bool(np.all(np.abs(x[12:]) < CONVERGED * np.sqrt(np.diag(cov)[12:]))), cov, res
 
-    step = max(1, len(r) // JOINT_SAMPLES)
-    for _ in range(ITERATIONS):  # on an even subsample until the anomalies settle
-        if advance(slice(None, None, step), float(step)):
-            break
-    if step > 1:  # then once on every sample
-        advance(slice(None), 1.0)
-    sigma = np.full(3, np.nan)
-    sigma[cols] = np.sqrt(np.diag(cov)[12:])
-    unseen = unseen_anomalies(estimate, alpha, sigma, chart_sigma)
-    if unseen:
-        return fit_joint(raw, roll, pitch, yaw, chart, prior=prior, known_scale=known_scale,
-                         estimate=tuple(n for n in estimate if n not in unseen),
-                         chart_sigma=chart_sigma,
-                         not_estimated=not_estimated + tuple(unseen.items()))
-    rms = float(np.sqrt(np.mean(np.sum(res ** 2, axis=1))))
-    fit = PoissonFit(PoissonModel.from_matrix(s_hat), cov[:12, :12], np.sqrt(var), rms,
-                     robust.weights, robust.outliers, prior)
-    return JointFit(fit, anomaly_result(alpha, sigma, estimate, not_estimated), cov)
+    step = max(1, len(everything[3]) // JOINT_SAMPLES)
+    subsample = tuple(np.ascontiguousarray(a[..., ::step]) for a in everything)
+    while estimate:
+        cols = [ANOMALY_TERMS.index(n) for n in estimate]
+        for _ in range(ITERATIONS):  # on an even subsample until the anomalies settle
+            settled, cov, res = advance(subsample, float(step), cols)
+            if settled:
+                break
+        if step > 1:  # then once on every sample
+            _, cov, res = advance(everything, 1.0, cols)
+        sigma = np.full(3, np.nan)
+        sigma[cols] = np.sqrt(np.diag(cov)[12:])
+        unseen = unseen_anomalies(estimate, alpha, sigma, chart_sigma)
+        if not unseen:
+            rms = float(np.sqrt(np.mean(np.sum(res ** 2, axis=0))))
+            fit = PoissonFit(PoissonModel.from_matrix(s_hat), cov[:12, :12], np.sqrt(var), rms,
+                             robust.weights, robust.outliers, prior)
+            return JointFit(fit, anomaly_result(alpha, sigma, estimate, not_estimated), cov)
+        # the chart for those, and the rest again from here (a warm start: a pass or two)
+        alpha[[ANOMALY_TERMS.index(n) for n in unseen]] = 0.0
+        estimate = tuple(n for n in estimate if n not in unseen)
+        not_estimated = not_estimated + tuple(unseen.items())
+    return JointFit(robust, anomaly_result(np.zeros(3), np.full(3, np.nan), (), not_estimated),
+                    robust.covariance)
 
 
 def vehicle_model(model: PoissonModel, declination_anomaly_deg: float) -> PoissonModel:

@@ -7,8 +7,7 @@ import io
 import json
 import math
 import os
-import sys
-from collections.abc import Callable
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -243,89 +242,203 @@ def heading_csv(cal: Calibration) -> str:
         for h in (r.heading_raw_deg, r.heading_vehicle_deg, r.heading_compensated_deg,
                   *field_cols.values()):
             data.append(np.where(near, h[idx], np.nan))
-    table = np.column_stack(data)
-    buf = io.StringIO()
-    buf.write(",".join(cols) + "\n")
-    np.savetxt(buf, table, delimiter=",", fmt="%.4f")
-    return buf.getvalue().replace("nan", "")
+    return ",".join(cols) + "\n" + fixed4_rows(np.column_stack(data))
+
+
+_DIGITS = np.array([np.arange(10_000) // p % 10 + ord("0") for p in (1000, 100, 10, 1)],
+                   np.uint8)  # _DIGITS[:, n]: the four digits of n < 10⁴ in ASCII, leading zeros
+
+
+def fixed4_rows(table: np.ndarray) -> str:
+    """The rows of ``table`` (n×m) exactly as ``np.savetxt(fmt="%.4f", delimiter=",")`` writes
+    them, NaN cells left empty, about five times faster: each |x|·10⁴ is rounded to an integer
+    (half to even, as '%.4f' rounds an exact half) and spelt four digits at a time, one row of
+    ``chars`` per character place of a cell. A cell this cannot spell exactly, being not finite,
+    beyond 2⁵², or within an ulp of a half (where the product's own rounding might decide), is
+    written by '%.4f' itself."""
+    x = table.ravel()
+    with np.errstate(over="ignore"):
+        y = np.abs(x) * 1e4
+    by_hand = ~(y < 2.0**52) | (np.abs(np.modf(y)[0] - 0.5) <= np.spacing(y))
+    k = np.rint(np.where(by_hand, 0.0, y)).astype(np.int64)
+    spelt = {i: ("%.4f" % x[i]).encode() for i in np.flatnonzero(by_hand & ~np.isnan(x))}
+    whole = k // 10_000
+    n_int = len(str(whole.max(initial=0)))  # integer digits of the widest cell
+    groups = -(-n_int // 4) + 1
+    digits = np.empty((4 * groups, x.size), np.uint8)  # k's, most significant first
+    for g in range(groups):
+        group = k // 10 ** (4 * (groups - 1 - g)) % 10_000
+        for d in range(4):
+            digits[4 * g + d] = _DIGITS[d].take(group)
+    int_digits = digits[-4 - n_int:-4]
+    for i in range(n_int - 1):  # no leading zeros
+        int_digits[i] *= whole >= 10 ** (n_int - 1 - i)
+    width = max([n_int + 6] + [len(s) for s in spelt.values()])  # of the widest cell
+    chars = np.zeros((width + 1, x.size), np.uint8)  # NUL: no character there
+    chars[0] = np.signbit(x) * ord("-")
+    chars[width - 5 - n_int:width - 5] = int_digits
+    chars[width - 5] = ord(".")
+    chars[width - 4:width] = digits[-4:]
+    chars[width] = ord(",")
+    chars[width, table.shape[1] - 1::table.shape[1]] = ord("\n")
+    chars[:width, by_hand] = 0  # NaN stays empty
+    for i, text in spelt.items():
+        chars[:len(text), i] = np.frombuffer(text, np.uint8)
+    cells = chars.T
+    return cells[cells != 0].tobytes().decode("ascii")
+
+
+Card = tuple[int, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def deviation_cards(cal: Calibration) -> list[Card]:
+    """What deviation.png shows, in plain values that pickle small: per compass its index, its
+    message and the card's heading, before, after, measured before and measured after (deg)."""
+    return [(r.index, r.samples.message, r.card.heading_deg, r.card.before_deg, r.card.after_deg,
+             r.card.measured_before_deg, r.card.measured_after_deg) for r in cal.compasses]
 
 
 def deviation_png(cal: Calibration, path: Path) -> None:
+    draw_deviation_png(deviation_cards(cal), path)
+
+
+def draw_deviation_png(cards: list[Card], path: Path) -> None:
+    """One panel per compass, written atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(cal.compasses), 1, figsize=(8, 3.2 * len(cal.compasses)),
-                             squeeze=False)
-    for ax, r in zip(axes[:, 0], cal.compasses):
-        card = r.card
-        ax.plot(card.heading_deg, card.before_deg, "o-", label="before (model)")
-        ax.plot(card.heading_deg, card.after_deg, "s-", label="after (model)")
-        ax.plot(card.heading_deg, card.measured_before_deg, "x", label="before (measured)")
-        ax.plot(card.heading_deg, card.measured_after_deg, "+", label="after (measured)")
+    n, height_in = len(cards), 3.2 * len(cards)
+    fig, axes = plt.subplots(n, 1, figsize=(8, height_in), squeeze=False)
+    # fixed margins, in inches where tight_layout puts them, for a fifth less drawing
+    top_in, bottom_in, gap_in = 0.4, 0.6, 0.8
+    panel_in = (height_in - top_in - bottom_in - (n - 1) * gap_in) / n
+    fig.subplots_adjust(left=0.85 / 8, right=1 - 0.25 / 8, top=1 - top_in / height_in,
+                        bottom=bottom_in / height_in, hspace=gap_in / panel_in)
+    for ax, (index, message, heading, before, after, measured_before, measured_after) in zip(
+            axes[:, 0], cards):
+        ax.plot(heading, before, "o-", label="before (model)")
+        ax.plot(heading, after, "s-", label="after (model)")
+        ax.plot(heading, measured_before, "x", label="before (measured)")
+        ax.plot(heading, measured_after, "+", label="after (measured)")
         ax.axhline(0.0, color="grey", lw=0.5)
-        ax.set_title(f"Compass {r.index} ({r.samples.message})")
+        ax.set_title(f"Compass {index} ({message})")
         ax.set_xlabel("magnetic heading (deg)")
         ax.set_ylabel("deviation (deg)")
         ax.set_xticks(np.arange(0, 361, 45))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
     tmp = path.with_name("." + path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        fig.savefig(tmp, dpi=100)
+        tmp.replace(path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
 
 
 class ReportError(OSError):
     """A report could not be written."""
 
 
-def _forked(fn: Callable[[], None], what: str) -> Callable[[], None]:
-    """Run ``fn`` in a forked child (the plot and the table each cost more than the rest of
-    the reports together); returns the wait for it, which raises if the child failed."""
-    if not hasattr(os, "fork"):
-        fn()
-        return lambda: None
-    read_end, write_end = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child: do the one thing, say why not if so, leave without clean-up
-        os.close(read_end)
-        code = 0
-        try:
-            fn()
-        except BaseException as exc:  # noqa: BLE001 - the parent turns this into one line
-            os.write(write_end, str(exc).encode()[:4000])
-            code = 1
-        finally:
-            os._exit(code)
-    os.close(write_end)
+class PlotChild:
+    """deviation.png from a child forked at the start of a command-line run: it imports
+    matplotlib (half a second) while the parent reads and calibrates, then draws the cards it is
+    sent (see write_reports). Leaving the block without ``draw`` ends the child at once, with no
+    file written. Enter it before any thread starts; without os.fork the plot is drawn here, in
+    ``wait``."""
 
-    def wait() -> None:
-        with os.fdopen(read_end, "rb") as pipe:
+    def __init__(self) -> None:
+        self._pid, self._job_fd, self._why_fd = 0, -1, -1  # no child, no pipes
+        self._job: tuple[list[Card], Path] | None = None
+
+    def __enter__(self) -> PlotChild:
+        if not hasattr(os, "fork"):
+            return self
+        job_r, job_w = os.pipe()
+        why_r, why_w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: draw what it is sent, say why not if so, leave without clean-up
+            os.close(job_w)
+            os.close(why_r)
+            code = 0
+            try:
+                _plot_when_sent(job_r)
+            except BaseException as exc:  # noqa: BLE001 - the parent turns this into one line
+                os.write(why_w, str(exc).encode()[:4000])
+                code = 1
+            finally:
+                os._exit(code)
+        os.close(job_r)
+        os.close(why_w)
+        self._pid, self._job_fd, self._why_fd = pid, job_w, why_r
+        return self
+
+    def draw(self, cards: list[Card], path: Path) -> None:
+        """Have the cards drawn into ``path``; ``wait`` for it."""
+        self._job = (cards, path)
+        if self._pid:
+            self._send(self._job)
+
+    def wait(self) -> None:
+        """Wait for the plot; raise ReportError if it could not be written."""
+        assert self._job is not None, "draw first"
+        if not self._pid:
+            draw_deviation_png(*self._job)
+            return
+        with os.fdopen(self._why_fd, "rb") as pipe:
             why = pipe.read().decode(errors="replace")
-        _, status = os.waitpid(pid, 0)
+        self._why_fd = -1
+        _, status = os.waitpid(self._pid, 0)
+        self._pid = 0
         if os.waitstatus_to_exitcode(status) != 0:
-            raise ReportError(f"could not write {what}: {why or 'the writer died'}")
-    return wait
+            raise ReportError(f"could not write {self._job[1]}: {why or 'the plotter died'}")
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self._job_fd >= 0:
+            self._send(None)  # nothing to draw: the child leaves
+        if self._why_fd >= 0:
+            os.close(self._why_fd)
+        if self._pid:
+            os.waitpid(self._pid, 0)
+
+    def _send(self, job: tuple[list[Card], Path] | None) -> None:
+        try:
+            with os.fdopen(self._job_fd, "wb") as pipe:
+                pickle.dump(job, pipe)
+        except BrokenPipeError:  # the child is gone already; wait says why
+            pass
+        self._job_fd = -1
+
+
+def _plot_when_sent(job_fd: int) -> None:
+    """In the child: import matplotlib, then draw the one job the parent sends (None: none)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401 - the slow import, done while the parent works
+
+    with os.fdopen(job_fd, "rb") as pipe:
+        try:
+            job = pickle.load(pipe)
+        except EOFError:  # the parent died
+            return
+    if job is not None:
+        draw_deviation_png(*job)
 
 
 def write_reports(cal: Calibration, out_dir: Path, source: str, *,
-                  in_children: bool = False) -> dict[str, Path]:
-    """Write every report into ``out_dir``; returns their paths by kind. ``in_children``: the
-    plot and heading.csv in forked processes, side by side (for a command-line run; not from
-    inside an event loop with sockets and threads of its own)."""
+                  plot: PlotChild | None = None) -> dict[str, Path]:
+    """Write every report into ``out_dir``; returns their paths by kind. ``plot``: the child
+    that draws deviation.png meanwhile (a command-line run), else it is drawn here, last."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {k: out_dir / n for k, n in (("json", "calibration.json"), ("param", "calibration.param"),
                                          ("card", "deviation.txt"), ("png", "deviation.png"),
                                          ("csv", "heading.csv"))}
-    slow = {"png": lambda: deviation_png(cal, paths["png"]),
-            "csv": lambda: ardupilot.atomic_write_text(paths["csv"], heading_csv(cal))}
-    waits = [_forked(fn, str(paths[k])) for k, fn in slow.items()] if in_children else []
-    if not in_children:
-        for fn in slow.values():
-            fn()
+    if plot is not None:
+        plot.draw(deviation_cards(cal), paths["png"])
+    ardupilot.atomic_write_text(paths["csv"], heading_csv(cal))
     ardupilot.atomic_write_text(paths["json"], json.dumps(calibration_json(cal, source), indent=2,
                                                           ensure_ascii=False) + "\n")
     header = [f"companion {__version__} calibration of {source}", f"status: {cal.status}"]
@@ -333,8 +446,10 @@ def write_reports(cal: Calibration, out_dir: Path, source: str, *,
                if r.solution.needs_reboot]
     ardupilot.write_param_file(paths["param"], all_params(cal), header)
     ardupilot.atomic_write_text(paths["card"], deviation_text(cal))
-    for wait in waits:
-        wait()
+    if plot is None:
+        deviation_png(cal, paths["png"])
+    else:
+        plot.wait()
     return paths
 
 
