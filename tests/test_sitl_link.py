@@ -253,7 +253,9 @@ def test_params_set_to_the_inverse_of_the_truth_give_the_body_field() -> None:
             for m in collect(conn, kind, 40):
                 b = truth_at_boot(srv, us(m)).field_body_mG
                 worst = max(worst, float(np.max(np.abs(mag(m) - b))))
-        assert worst <= 1.0
+        # int16 truncation (< 1 mG), plus the stamps' resolution against a rolling field
+        # (SCALED_IMU2's is 1 ms) and float32 parameters: a CI run once saw 1.0018 mG
+        assert worst <= 1.05
         # and before the calibration the compass was far off
         raw = srv.call(lambda: sim.compasses[0].sensor_field_mG(
             sim.truth_at(sim.unix_us).field_body_mG[None])[0])
