@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion import ardupilot, frames, geomag, model, quality
-from companion.estimation.fit import OBSERVED_RATIO, PoissonFit, Prior, fit_poisson
+from companion.estimation.fit import OBSERVED_RATIO, FitError, PoissonFit, Prior, fit_poisson
 from companion.estimation.observability import (ErrorBudget, Observability, error_budget,
                                                 observability)
 from companion.estimation.lag import LagEstimate, estimate_lag, estimate_lag_vertical
@@ -398,7 +398,9 @@ def gps_yaw_track(log: LogData) -> YawTrack | None:
 def calibrate(log: LogData, settings: Settings = Settings(),
               gyrocompass: YawTrack | None = None) -> Calibration:
     """Calibrate every compass of a log (or the one chosen). ``gyrocompass``: a true-heading
-    track on the log's boot clock (from an NMEA file recorded beside it)."""
+    track on the log's boot clock (from an NMEA file recorded beside it). A compass with no
+    usable sample (a dead sensor) is left out, with the reason in the warnings, and the others
+    calibrated; with none left, the reason is the error."""
     found = {m.index: len(m.t_s) for m in log.mags}
     stray = quality.stray_compasses(found)
     mags = [m for m in log.mags if settings.compass in (None, m.index) and m.index not in stray]
@@ -436,10 +438,20 @@ def calibrate(log: LogData, settings: Settings = Settings(),
         return replace(with_lag(log, s0, lag.lag_s, settings.max_gap_s, track)
                        if lag.lag_s else s0, lag=lag)
 
-    samples = per_compass(lagged, mags)
+    def lagged_or_why(mag: MagStream) -> CompassSamples | LogError | FitError:
+        try:
+            return lagged(mag)
+        except (LogError, FitError) as exc:  # this compass's data, or the whole log's
+            return exc
+
+    outcomes = per_compass(lagged_or_why, mags)
+    samples = [o for o in outcomes if isinstance(o, CompassSamples)]
+    left_out = [f"left out: {o}" for o in outcomes if not isinstance(o, CompassSamples)]
+    if not samples:  # nothing to calibrate: the first reason is the answer
+        raise next(o for o in outcomes if not isinstance(o, CompassSamples))
     year = settings.decimal_year if settings.decimal_year is not None else geomag.decimal_year(
         float(np.median(samples[0].t_s)) + log.unix_offset_s)
     cal = calibrate_samples(samples, params, settings, year, reference)
     said = ([quality.describe_stray(found, stray)] if stray else []) + (
-        [quality.describe_missing(missing)] if missing else [])
+        [quality.describe_missing(missing)] if missing else []) + left_out
     return replace(cal, warnings=(*said, *cal.warnings)) if said else cal

@@ -357,3 +357,29 @@ def test_a_report_that_cannot_be_written_is_one_line_exit_2(runs, tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "could not write" in err[0] and "deviation.png" in err[0], err
     assert (bad / "calibration.json").exists() and (bad / "heading.csv").exists()
+
+
+def test_a_dead_compass_is_left_out_and_the_others_calibrated(runs, tmp_path, capsys):
+    """Compass 2 stuck (ArduPilot repeats one reading from start to end): the replay still
+    calibrates compass 1 as well as with both alive, says why compass 2 is left out, exits 0;
+    with compass 2 chosen alone, that reason is the one-line error and the exit 2."""
+    import dataclasses
+
+    from companion.sources.read import read_log
+
+    truth, out, _ = runs("moderate_turn")
+    log = read_log(Path(truth["tlog"]))
+    dead = [m if m.index != 2 else dataclasses.replace(
+        m, field_mG=np.tile(m.field_mG[0], (len(m.t_s), 1))) for m in log.mags]
+    bin_path = tmp_path / "00000002.BIN"
+    write_bin_like(dataclasses.replace(log, mags=dead), bin_path)
+    assert cli.main(["replay", str(bin_path), "--out", str(tmp_path / "o"), "-q"]) == 0
+    cal = json.loads((tmp_path / "o" / "calibration.json").read_text())
+    assert [c["index"] for c in cal["compasses"]] == [1]
+    assert any(w.startswith("left out: compass 2:") and "frozen" in w for w in cal["warnings"])
+    assert after_rms(truth, tmp_path / "o")[1] <= 0.05
+    capsys.readouterr()
+    assert cli.main(["replay", str(bin_path), "--compass", "2", "--out", str(tmp_path / "p"),
+                     "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "compass 2" in err[0] and "frozen" in err[0], err
