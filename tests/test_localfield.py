@@ -269,6 +269,10 @@ def test_live_true_heading_uses_the_local_declination(broker):
     for c in late:
         assert abs(c["declination_deg"] - local_decl) <= 0.1  # the chart is 0.8° off
         assert 0 < c["true_error_deg"] < 0.1
-        assert abs(c["field_total_mG"] - np.linalg.norm(local)) < 0.02 * np.linalg.norm(local)
-        assert abs(c["inclination_deg"] - np.degrees(np.arctan2(
-            local[2], np.hypot(local[0], local[1])))) < 1.0
+    # the measured field is one sample's (1.5 mG of noise a component): its median over the
+    # late samples, within 2 % of the local field's total (the gain takes the chart's, 1 % off)
+    # and 1° of its inclination (one sample's total once fell 3.4 σ short of that bound)
+    total = np.median([c["field_total_mG"] for c in late])
+    assert abs(total - np.linalg.norm(local)) < 0.02 * np.linalg.norm(local)
+    incl = np.median([c["inclination_deg"] for c in late])
+    assert abs(incl - np.degrees(np.arctan2(local[2], np.hypot(local[0], local[1])))) < 1.0
