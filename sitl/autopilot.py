@@ -53,7 +53,7 @@ from companion.ardupilot import names as compass_param_names
 from companion.link.signing import SigningParser, new_signing, raise_timestamp
 from sitl import sensors
 from sitl.scenario import Scenario
-from sitl.ship import ShipModel, body_rates, integrate_track
+from sitl.ship import ShipAttitude, ShipModel, body_rates, integrate_track
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -263,9 +263,13 @@ class Simulator:
                  signing_key: bytes | None = None) -> None:
         self.scenario = scenario
         self.seed = seed
-        ship_rng, self._mag_rng, self._att_rng, self._ekf_rng, self._gps_rng = (
-            np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5))
+        ship_rng, self._mag_rng, self._att_rng, self._ekf_rng, self._gps_rng, ref_rng = (
+            np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6))
         self.ship = ShipModel.from_config(scenario.ship, scenario.sea, ship_rng)
+        self.reference_errors = sensors.ReferenceErrors.from_config(scenario.attitude_error,
+                                                                    ref_rng)
+        self._gps_yaw_wander = sensors.GaussMarkov.random(
+            scenario.gps.yaw_wander_deg, scenario.gps.yaw_correlation_time_s, ref_rng)
         self.compasses = tuple(sensors.CompassTruth.from_config(i + 1, c)
                                for i, c in enumerate(scenario.compasses))
         self._stream_defaults_hz = {s: DEFAULT_STREAM_HZ for s in STREAMS}
@@ -489,8 +493,7 @@ class Simulator:
         t_s = self._sim_s(t_us)
         mag = self._mag_float_mG(c, t_s, self._ekf_rng)
         att = self.ship.attitude(t_s)
-        roll, pitch = sensors.tilt_reference(att.roll_rad, att.pitch_rad,
-                                             self.scenario.attitude_error)
+        roll, pitch = self._reference_tilt(t_s, att)
         heading = frames.heading(mag, roll, pitch) + self.params["COMPASS_DEC"]
         return frames.wrap_pi(heading - att.yaw_rad)
 
@@ -646,13 +649,20 @@ class Simulator:
 
     def _reported_attitude(self, t_us: NDArray[np.int64]) -> tuple[Array, Array, Array, Array]:
         """Roll, pitch, yaw (N,) rad as the AHRS reports them, and body rates (N, 3)."""
-        att = self.ship.attitude(self._sim_s(t_us))
-        roll, pitch = sensors.tilt_reference(att.roll_rad, att.pitch_rad,
-                                             self.scenario.attitude_error)
+        t_s = self._sim_s(t_us)
+        att = self.ship.attitude(t_s)
+        roll, pitch = self._reference_tilt(t_s, att)
         noise = sensors.attitude_noise_rad(len(t_us), self.scenario.attitude_error,
                                            self._att_rng)
         yaw = att.yaw_rad + self.ekf_yaw_error_rad(t_us) + noise[:, 2]
+        if self.scenario.yaw_source != "compass":  # a trusted EKF yaw wanders slowly
+            yaw = yaw + self.reference_errors.yaw_error_rad(t_s)
         return roll + noise[:, 0], pitch + noise[:, 1], frames.wrap_pi(yaw), body_rates(att)
+
+    def _reference_tilt(self, t_s: Array, att: ShipAttitude) -> tuple[Array, Array]:
+        """Roll and pitch (N,) rad as the EKF holds them, white noise apart."""
+        d_roll, d_pitch = self.reference_errors.tilt_error_rad(t_s, self.ship)
+        return att.roll_rad + d_roll, att.pitch_rad + d_pitch
 
     def _attitude(self, t_us: NDArray[np.int64]) -> list[tuple[int, Any]]:
         roll, pitch, yaw, rates = self._reported_attitude(t_us)
@@ -670,7 +680,7 @@ class Simulator:
         yaw_cd = np.zeros(len(t_us), dtype=int)
         hdg_acc = 0
         if gps.dual_antenna:
-            yaw = np.degrees(self.ship.attitude(t_s).yaw_rad) + \
+            yaw = np.degrees(self.ship.attitude(t_s).yaw_rad + self._gps_yaw_wander.at(t_s)) + \
                 self._gps_rng.normal(0.0, gps.yaw_noise_deg, len(t_us))
             yaw_cd = np.round(np.mod(yaw, 360.0) * 100).astype(int) % 36000
             yaw_cd[yaw_cd == 0] = 36000  # 0 means "no yaw"

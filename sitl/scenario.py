@@ -95,13 +95,35 @@ class SeaConfig:
 
 @dataclass(frozen=True)
 class AttitudeErrorConfig:
-    """Errors of the attitude reference (the autopilot's roll/pitch/yaw), degrees."""
+    """Errors of the attitude reference (the autopilot's roll/pitch/yaw), degrees.
 
-    roll_bias_deg: float = 0.0
-    pitch_bias_deg: float = 0.0
-    roll_noise_deg: float = field(default=0.0, metadata=_range(0.0))
-    pitch_noise_deg: float = field(default=0.0, metadata=_range(0.0))
-    yaw_noise_deg: float = field(default=0.0, metadata=_range(0.0))
+    As an EKF errs (:class:`sitl.sensors.ReferenceErrors`): a constant bias, a slow wander
+    (first-order Gauss-Markov: σ² exp(−|Δt|/τ)), the vertical tilted by the accelerations the
+    filter does not model (the waves' at the lever arm of the IMU above the roll centre, and a
+    fraction of the centripetal one in a turn, both seen through the filter's own time constant
+    ``correlation_time_s``) and white noise. The defaults are those of a real ArduPilot EKF3 in
+    waves (ArduPilot SITL motorboat, ATTITUDE against SIMSTATE: roll mean 0.21° σ 0.15°, pitch
+    mean 0.10° σ 0.26°, correlation time about 8.5 s); zero every field for a perfect reference.
+    """
+
+    roll_bias_deg: float = 0.2
+    pitch_bias_deg: float = 0.1
+    roll_wander_deg: float = field(default=0.14, metadata=_range(0.0))
+    pitch_wander_deg: float = field(default=0.25, metadata=_range(0.0))
+    correlation_time_s: float = field(default=8.5, metadata=_range(gt=0.0, hi=3600.0))
+    wave_lever_m: float = field(default=0.5, metadata=_range(0.0, 50.0))
+    turn_coupling: float = field(default=0.1, metadata=_range(0.0, 1.0))
+    roll_noise_deg: float = field(default=0.02, metadata=_range(0.0))
+    pitch_noise_deg: float = field(default=0.02, metadata=_range(0.0))
+    yaw_noise_deg: float = field(default=0.05, metadata=_range(0.0))
+    yaw_wander_deg: float = field(default=0.1, metadata=_range(0.0))  # of a trusted EKF yaw
+    yaw_correlation_time_s: float = field(default=60.0, metadata=_range(gt=0.0, hi=36000.0))
+
+    @classmethod
+    def perfect(cls) -> "AttitudeErrorConfig":
+        """A reference without any error (for tests of the mechanics, not of accuracy)."""
+        return cls(**{f.name: 0.0 for f in dataclasses.fields(cls)
+                      if not f.name.endswith("correlation_time_s")})
 
 
 @dataclass(frozen=True)
@@ -118,6 +140,8 @@ class GpsConfig:
     rate_hz: float = field(default=5.0, metadata=_range(gt=0.0, hi=50.0))
     dual_antenna: bool = False  # GPS_RAW_INT.yaw carries the true heading
     yaw_noise_deg: float = field(default=0.2, metadata=_range(0.0))
+    yaw_wander_deg: float = field(default=0.1, metadata=_range(0.0))  # slow: multipath, baseline
+    yaw_correlation_time_s: float = field(default=60.0, metadata=_range(gt=0.0, hi=36000.0))
     satellites: int = field(default=14, metadata=_range(0, 60))
 
 

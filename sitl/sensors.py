@@ -1,4 +1,5 @@
-"""Sensors: the Poisson truth of each compass, noise, spikes, int16 quantisation, attitude errors.
+"""Sensors: the Poisson truth of each compass, noise, spikes, int16 quantisation, and the
+attitude reference's errors as an EKF has them (:class:`ReferenceErrors`).
 
 A magnetometer sample in its own (sensor) frame, mG — vessel paper (1), (5)::
 
@@ -24,6 +25,7 @@ from companion import geomag
 from companion.ardupilot import CompassCorrection, rotation_matrix
 from companion.model import PoissonModel
 from sitl.scenario import AnomalyConfig, AttitudeErrorConfig, CompassConfig
+from sitl.ship import ShipModel
 
 Array = NDArray[np.float64]
 INT16_MIN, INT16_MAX = -32768, 32767
@@ -96,11 +98,79 @@ def publish_mag(correction: CompassCorrection, sensor_mG: ArrayLike) -> NDArray[
     return quantise_int16(correction.apply(sensor_mG))
 
 
-def tilt_reference(roll_rad: ArrayLike, pitch_rad: ArrayLike, err: AttitudeErrorConfig
-                   ) -> tuple[Array, Array]:
-    """Roll and pitch (N,) rad as the attitude reference holds them: truth + bias."""
-    return (np.asarray(roll_rad, dtype=float) + np.radians(err.roll_bias_deg),
-            np.asarray(pitch_rad, dtype=float) + np.radians(err.pitch_bias_deg))
+GRAVITY_M_S2 = 9.80665
+GAUSS_MARKOV_COMPONENTS = 48
+GAUSS_MARKOV_MAX_OMEGA_RAD_S = 2.0 * np.pi * 5.0  # faster wander is the white noise's part
+
+
+@dataclass(frozen=True, eq=False)
+class GaussMarkov:
+    """A stationary error with exponential autocorrelation ``σ² exp(−|Δt|/τ)`` (first-order
+    Gauss-Markov), as a pure function of time so that every message and the truth agree on it.
+
+    Random-frequency method: ``x(t) = σ √(2/K) Σ_k cos(ω_k t + φ_k)`` with ``ω_k = |c_k|/τ``,
+    ``c_k`` standard Cauchy and ``φ_k`` uniform: ``E[x(t) x(t+Δ)] = σ² E[cos ωΔ] = σ² e^{−|Δ|/τ}``.
+    """
+
+    sigma_rad: float
+    omega_rad_s: Array  # (K,)
+    phase_rad: Array  # (K,)
+
+    @classmethod
+    def random(cls, sigma_deg: float, tau_s: float, rng: np.random.Generator) -> GaussMarkov:
+        k = GAUSS_MARKOV_COMPONENTS
+        omega = np.minimum(np.abs(rng.standard_cauchy(k)) / tau_s, GAUSS_MARKOV_MAX_OMEGA_RAD_S)
+        return cls(float(np.radians(sigma_deg)), omega, rng.uniform(0.0, 2.0 * np.pi, k))
+
+    def at(self, t_s: ArrayLike) -> Array:
+        """The error (N,) rad at times (N,) s."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        if self.sigma_rad == 0.0:
+            return np.zeros(len(t))
+        amp = self.sigma_rad * np.sqrt(2.0 / len(self.omega_rad_s))
+        return amp * np.cos(np.outer(t, self.omega_rad_s) + self.phase_rad).sum(axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceErrors:
+    """What the attitude reference (the autopilot's EKF) gets wrong, as functions of time.
+
+    Roll and pitch, per axis: ``bias + wander(t) + (h/g)·LPF_τ[α(t)] (+ c·v·r/g for roll)``;
+    the vertical is tilted by the horizontal acceleration the filter does not model — the waves'
+    angular acceleration ``α`` at the lever arm ``h`` of the IMU above the roll centre, seen
+    through the filter's time constant ``τ``, and in a turn at rate ``r`` a fraction ``c`` of the
+    centripetal ``v·r``. Yaw (a trusted EKF yaw, GPS-yaw fused): ``wander(t)``. The white noise
+    of each angle is added by the autopilot from its own generator.
+    """
+
+    config: AttitudeErrorConfig
+    roll: GaussMarkov
+    pitch: GaussMarkov
+    yaw: GaussMarkov
+
+    @classmethod
+    def from_config(cls, err: AttitudeErrorConfig, rng: np.random.Generator) -> ReferenceErrors:
+        tau = err.correlation_time_s
+        return cls(err, GaussMarkov.random(err.roll_wander_deg, tau, rng),
+                   GaussMarkov.random(err.pitch_wander_deg, tau, rng),
+                   GaussMarkov.random(err.yaw_wander_deg, err.yaw_correlation_time_s, rng))
+
+    def tilt_error_rad(self, t_s: ArrayLike, ship: ShipModel) -> tuple[Array, Array]:
+        """Roll and pitch errors (N,) rad of the reference at times (N,) s."""
+        err, t = self.config, np.atleast_1d(np.asarray(t_s, dtype=float))
+        lever = err.wave_lever_m / GRAVITY_M_S2
+        tau = err.correlation_time_s
+        _, turn_rate = ship.programme.heading(t)
+        roll = (np.radians(err.roll_bias_deg) + self.roll.at(t)
+                + lever * ship.roll.filtered_acceleration(t, tau)
+                + err.turn_coupling * ship.config.speed_m_s * turn_rate / GRAVITY_M_S2)
+        pitch = (np.radians(err.pitch_bias_deg) + self.pitch.at(t)
+                 + lever * ship.pitch.filtered_acceleration(t, tau))
+        return roll, pitch
+
+    def yaw_error_rad(self, t_s: ArrayLike) -> Array:
+        """Slow yaw error (N,) rad of a trusted (not compass-fused) EKF yaw."""
+        return self.yaw.at(t_s)
 
 
 def attitude_noise_rad(n: int, err: AttitudeErrorConfig, rng: np.random.Generator) -> Array:

@@ -62,6 +62,17 @@ class Waves:
         dm = self.modulation_depth * wm * np.cos(wm * t + self.modulation_phase_rad)
         return m * s, dm * s + m * ds
 
+    def filtered_acceleration(self, t_s: ArrayLike, tau_s: float) -> Array:
+        """Angular acceleration (N,) rad/s² seen through a first-order low-pass of time constant
+        ``tau_s``: each component ``−a ω² sin(ωt + φ)`` gains ``1/√(1 + (ωτ)²)`` and lags by
+        ``atan(ωτ)``; the slow modulation multiplies the result."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        w = 2.0 * np.pi / self.period_s
+        gain = self.amplitude_rad * w ** 2 / np.sqrt(1.0 + (w * tau_s) ** 2)
+        acc = -np.sin(np.outer(t, w) + self.phase_rad - np.arctan(w * tau_s)) @ gain
+        wm = 2.0 * np.pi / self.modulation_period_s
+        return (1.0 + self.modulation_depth * np.sin(wm * t + self.modulation_phase_rad)) * acc
+
 
 @dataclass(frozen=True, eq=False)
 class HeadingProgramme:

@@ -1,0 +1,79 @@
+"""How the simulator's attitude reference errs, beside a real ArduPilot EKF.
+
+Roll and pitch error (reported minus true) of the reference: mean, standard deviation and
+correlation time (the lag at which the autocorrelation of the error, less its mean, falls to
+1/e). The simulator's figures come from its own reference against its truth, for every
+scenario in configs/; a real ArduPilot SITL telemetry log (ATTITUDE against SIMSTATE, the
+simulator's truth, in the same log) is measured the same way when one is given.
+
+    .venv/bin/python benchmarks/attitude_errors.py [REAL_SITL.tlog ...]
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from sitl.scenario import load_scenario, scenario_names
+from sitl.autopilot import Simulator
+
+SAMPLE_S = 0.1
+DURATION_S = 1200.0
+
+
+def stats(t_s: np.ndarray, err_deg: np.ndarray) -> tuple[float, float, float]:
+    """(mean, std, correlation time) of an error series on a (nearly) even time grid."""
+    grid = np.arange(t_s[0], t_s[-1], SAMPLE_S)
+    e = np.interp(grid, t_s, err_deg)
+    x = e - e.mean()
+    n = len(x)
+    spec = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(spec * np.conj(spec))[:n] / (x @ x)
+    below = np.nonzero(acf < np.exp(-1.0))[0]
+    tau = below[0] * SAMPLE_S if len(below) else float("nan")
+    return float(e.mean()), float(e.std()), float(tau)
+
+
+def simulated(name: str) -> list[tuple[float, float, float]]:
+    sim = Simulator(load_scenario(name), seed=1)
+    t_s = np.arange(0.0, DURATION_S, SAMPLE_S)
+    t_us = sim._start_us + np.round(t_s * 1e6).astype(np.int64)
+    roll, pitch, _, _ = sim._reported_attitude(t_us)
+    att = sim.ship.attitude(t_s)
+    return [stats(t_s, np.degrees(roll - att.roll_rad)),
+            stats(t_s, np.degrees(pitch - att.pitch_rad))]
+
+
+def real(path: str) -> list[tuple[float, float, float]]:
+    from pymavlink import mavutil
+    log = mavutil.mavlink_connection(path)
+    att, sim = [], []
+    while (m := log.recv_match(type=["ATTITUDE", "SIMSTATE"])) is not None:
+        t = getattr(m, "_timestamp", 0.0)
+        (att if m.get_type() == "ATTITUDE" else sim).append((t, m.roll, m.pitch))
+    a, s = np.array(att), np.array(sim)
+    roll_true = np.interp(a[:, 0], s[:, 0], s[:, 1])
+    pitch_true = np.interp(a[:, 0], s[:, 0], s[:, 2])
+    return [stats(a[:, 0], np.degrees(a[:, 1] - roll_true)),
+            stats(a[:, 0], np.degrees(a[:, 2] - pitch_true))]
+
+
+def row(name: str, r: list[tuple[float, float, float]]) -> str:
+    (rm, rs, rt), (pm, ps, pt) = r
+    return (f"| {name} | {rm:+.2f} | {rs:.2f} | {rt:.1f} | {pm:+.2f} | {ps:.2f} | {pt:.1f} |")
+
+
+def main(argv: list[str]) -> int:
+    print("| source | roll mean ° | roll σ ° | roll τ s | pitch mean ° | pitch σ ° | pitch τ s |")
+    print("|---|---|---|---|---|---|---|")
+    print("| real SITL (README of shared/ardupilot-sitl) | +0.21 | 0.15 | 8.5 | +0.10 | 0.26 | 8.5 |")
+    for path in argv:
+        print(row(f"real SITL {path.rsplit('/', 1)[-1]}", real(path)))
+    for name in scenario_names():
+        print(row(f"simulator {name}", simulated(name)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
