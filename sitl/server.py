@@ -120,7 +120,7 @@ def generate_tlog(scenario: Scenario | str | Path, path: str | Path, duration_s:
     request_logging_rates(sim, rate, sc.gps.rate_hz)
     end_s = float(duration_s)
     with TlogWriter(path) as writer:
-        while sim.elapsed_s < end_s - 1e-9:
+        while end_s - sim.elapsed_s >= 1e-6:  # the simulator steps whole microseconds
             writer.write(sim.advance(min(TLOG_CHUNK_S, end_s - sim.elapsed_s)))
         packets = writer.packets
     truth = sim.truth()

@@ -66,7 +66,7 @@ def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path):
     for name, value in result.pushed_params.items():
         assert np.float32(final[name]) == np.float32(value), name
     for index, rms in after_rms(sim, final).items():
-        assert rms <= 0.05, (index, rms)  # the replay bar at moderate sea
+        assert rms <= 0.35, (index, rms)  # the replay bar at moderate sea, with an EKF's errors
     # the backup holds the values from before the push
     backups = list((tmp_path / "backups").glob("backup-*.param"))
     assert len(backups) == 1
@@ -272,7 +272,7 @@ def test_compass_derived_yaw_goes_yaw_free_and_pushes(tmp_path):
     assert cal.reference.yaw_source == "none" and not cal.reference.circular
     assert result.state == State.VERIFIED
     for index, rms in after_rms(sim, sim.params.snapshot(), cal).items():
-        assert rms <= 0.1, (index, rms)
+        assert rms <= 0.4, (index, rms)  # 0.27° measured with an EKF's tilt errors
 
 
 def test_live_gyrocompass_is_the_reference_when_the_ekf_yaw_is_the_compass(tmp_path):

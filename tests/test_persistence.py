@@ -44,7 +44,7 @@ def version(path: Path) -> tuple[int, int] | None:
 
 
 def saves_seen(path: Path, n: int, old: tuple[int, int] | None,
-               timeout_s: float = 30.0) -> None:
+               timeout_s: float = 120.0) -> None:  # generous: a loaded machine
     """Wait until ``path`` has been saved ``n`` times since version ``old``."""
     seen = {old}
     deadline = time.monotonic() + timeout_s

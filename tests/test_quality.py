@@ -406,7 +406,7 @@ def test_faults_in_a_simulator_tlog_are_counted_and_cost_nothing(sim, clean, cap
         err0 = heading_errors_deg(truth, index, c0["ardupilot_params"])
         moved = evaluate.rms(frames.wrap_180(err - err0))
         assert moved <= 0.01, (index, moved)  # degrees, on independent headings and tilts
-        assert evaluate.rms(err) <= 0.05, index  # the replay's bar against the truth
+        assert evaluate.rms(err) <= 0.3, index  # the replay's bar against the truth (EKF errors)
 
 
 def test_a_dead_compass_is_one_line_exit_2(sim, tmp_path, capsys):
@@ -498,7 +498,7 @@ def test_bit_flips_still_calibrate_within_10_percent(sim, kind, capsys):
               f"{evaluate.rms(err):.4f}° (clean {evaluate.rms(err0):.4f}°)")
         assert dF <= 0.10 and dM <= 0.10, (i, dF, dM)
         assert moved <= 0.10 * correction, (i, moved, correction)
-        assert evaluate.rms(err) <= 0.05, i
+        assert evaluate.rms(err) <= 0.3, i  # the replay's bar against the truth (EKF errors)
     if kind == "bin":  # the damage was seen and said
         assert any("bad input" in w for w in cal["warnings"])
         assert any(w.startswith("ignored") and "damaged instance" in w for w in cal["warnings"])

@@ -35,7 +35,7 @@ TIMEOUT_S = 10.0
 def quiet(s: Scenario, *, sea: bool = False, **ship: Any) -> Scenario:
     """No noise or spikes (and no sea unless asked): the truth is exactly what is published."""
     return dataclasses.replace(
-        s, sea=s.sea if sea else SeaConfig(), attitude_error=AttitudeErrorConfig(),
+        s, sea=s.sea if sea else SeaConfig(), attitude_error=AttitudeErrorConfig.perfect(),
         compasses=tuple(dataclasses.replace(c, noise_mG=0.0, spike_fraction=0.0)
                         for c in s.compasses),
         ship=dataclasses.replace(s.ship, **ship))

@@ -36,7 +36,7 @@ def decode(packets: list[tuple[int, bytes]]) -> list:
 def quiet(s: Scenario, **ship: object) -> Scenario:
     """The scenario without noise, spikes or sea (a static truth to compare against)."""
     return dataclasses.replace(
-        s, sea=SeaConfig(), attitude_error=AttitudeErrorConfig(),
+        s, sea=SeaConfig(), attitude_error=AttitudeErrorConfig.perfect(),
         compasses=tuple(dataclasses.replace(c, noise_mG=0.0, spike_fraction=0.0)
                         for c in s.compasses),
         ship=dataclasses.replace(s.ship, **ship))  # type: ignore[arg-type]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -17,6 +18,7 @@ from companion.ardupilot import CompassCorrection, dequantise
 from companion.model import PoissonModel
 from sitl import generate_tlog, load_scenario
 from sitl.autopilot import PARAM_DEFS
+from sitl.scenario import AttitudeErrorConfig
 from sitl.cli import main
 from sitl.server import truth_path
 
@@ -95,10 +97,14 @@ def test_truth_json(calm: tuple[dict[str, Any], list[Any], Path]) -> None:
     assert {"roll_bias_deg", "pitch_noise_deg"} <= set(on_disk["attitude_error"])
 
 
-def test_truth_explains_the_log(calm: tuple[dict[str, Any], list[Any], Path]) -> None:
-    """Undo the vehicle's correction and the Poisson truth, rotate by the logged attitude:
-    the mean field in NED is the WMM field of the truth file (vessel paper (1), (4))."""
-    truth, msgs, _ = calm
+def test_truth_explains_the_log(tmp_path: Path) -> None:
+    """Undo the vehicle's correction and the Poisson truth, rotate by the logged attitude (of a
+    reference without error): the mean field in NED is the WMM field of the truth file (vessel
+    paper (1), (4))."""
+    sc = dataclasses.replace(load_scenario("calm_turn"),
+                             attitude_error=AttitudeErrorConfig.perfect())
+    truth = generate_tlog(sc, tmp_path / "perfect.tlog", DURATION_S, seed=3, rate_hz=20.0)
+    msgs = read(tmp_path / "perfect.tlog")
     att = {m.time_boot_ms: m for m in msgs if m.get_type() == "ATTITUDE"}
     raw = [m for m in msgs if m.get_type() == "RAW_IMU" and m.time_usec // 1000 in att]
     published = np.array([[m.xmag, m.ymag, m.zmag] for m in raw], dtype=float)
@@ -112,7 +118,7 @@ def test_truth_explains_the_log(calm: tuple[dict[str, Any], list[Any], Path]) ->
     f = truth["earth_field"]
     expected = np.array([f["north_nT"], f["east_nT"], f["down_nT"]]) / 100.0
     np.testing.assert_allclose(ned.mean(axis=0), expected, atol=0.5)
-    assert ned.std(axis=0).max() < 3.0  # noise 1.5 mG, attitude noise 0.05°
+    assert ned.std(axis=0).max() < 3.0  # noise 1.5 mG
 
 
 def test_spikes_in_the_log(tmp_path: Path) -> None:
