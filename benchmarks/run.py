@@ -2,7 +2,8 @@
 
 Prints each table and writes benchmarks/results.md with the machine description:
 simulator speed, log reading (ours vs pymavlink), replay of a one-hour 50 Hz tlog (wall time,
-peak memory), accuracy per scenario and seconds of rolling, live CPU and latency, and the load
+peak memory), the simulator's attitude errors beside real SITL's, the honesty of the predicted
+error on randomised voyages, accuracy per scenario and seconds of rolling, live CPU and latency, and the load
 of hours of 50 Hz traffic on the live collector (1 simulated hour; ``BENCH_LOAD_HOURS=8`` for
 the full eight, about half an hour).
 """
@@ -122,7 +123,21 @@ def main() -> int:
     from localfield import main as localfield
     from live import main as live
 
-    steps += [("Accuracy against the simulator's truth", accuracy),
+    def attitude_errors() -> list[str]:  # the simulator's reference errors beside real SITL's
+        out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "attitude_errors.py")],
+                             capture_output=True, text=True, check=True, cwd=ROOT).stdout
+        return out.strip().splitlines()
+
+    def honesty() -> list[str]:  # randomised voyages: does the predicted error hold?
+        out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "honesty.py"),
+                              "--cases", os.environ.get("BENCH_HONESTY_CASES", "60")],
+                             capture_output=True, text=True, check=True, cwd=ROOT).stdout
+        return out.strip().splitlines()
+
+    steps += [("Attitude reference errors: simulator against real ArduPilot SITL",
+               attitude_errors),
+              ("Honesty: predicted against delivered heading error", honesty),
+              ("Accuracy against the simulator's truth", accuracy),
               ("Local field against the chart", localfield),
               ("Live companion: CPU and latency", live)]
 

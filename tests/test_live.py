@@ -4,6 +4,7 @@ the live service collecting, solving and pushing, real mosquitto and real UDP fo
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import socket
 
@@ -17,14 +18,23 @@ from companion import cli, service
 from companion.live import State
 from companion.outputs.report import all_params
 from sitl import evaluate
+from sitl.scenario import AttitudeErrorConfig
 from sitl.server import SimServer, parse_endpoint
 
 pytest_plugins = ["mqtt_broker"]
 SPEEDUP = 40.0
 
 
-async def with_sim(scenario: str, body, *, seed: int = 3, before=None):
-    sim = sitl.Simulator(sitl.load_scenario(scenario), seed=seed)
+def perfect(scenario: str) -> sitl.Scenario:
+    """A scenario with a reference without error: for tests of the live mechanics (push,
+    verify, refusals, outputs), not of accuracy."""
+    return dataclasses.replace(sitl.load_scenario(scenario),
+                               attitude_error=AttitudeErrorConfig.perfect())
+
+
+async def with_sim(scenario: str | sitl.Scenario, body, *, seed: int = 3, before=None):
+    sc = sitl.load_scenario(scenario) if isinstance(scenario, str) else scenario
+    sim = sitl.Simulator(sc, seed=seed)
     if before is not None:
         before(sim)
     async with SimServer(sim, endpoint=parse_endpoint("tcp:127.0.0.1:0"),
@@ -60,13 +70,13 @@ def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path):
             backup_dir=tmp_path / "backups", state_dir=tmp_path / "state", max_run_s=120.0,
             stop_after=(State.VERIFIED, State.ROLLED_BACK)))
 
-    sim, result = asyncio.run(with_sim("moderate_turn", body))
+    sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body))
     assert result.state == State.VERIFIED and result.push_status == "verified"
     final = sim.params.snapshot()
     for name, value in result.pushed_params.items():
         assert np.float32(final[name]) == np.float32(value), name
     for index, rms in after_rms(sim, final).items():
-        assert rms <= 0.35, (index, rms)  # the replay bar at moderate sea, with an EKF's errors
+        assert rms <= 0.05, (index, rms)  # the replay bar at moderate sea, perfect reference
     # the backup holds the values from before the push
     backups = list((tmp_path / "backups").glob("backup-*.param"))
     assert len(backups) == 1
@@ -104,7 +114,7 @@ def test_armed_vehicle_is_refused_and_nothing_written(tmp_path):
             backup_dir=tmp_path / "b", max_run_s=60.0,
             stop_after=(State.VERIFIED, State.ROLLED_BACK)))
 
-    sim, result = asyncio.run(with_sim("moderate_turn", body, before=arm))
+    sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body, before=arm))
     assert sim.armed
     assert result.push_status == "refused" and result.state == State.ROLLED_BACK
     assert sim.params.snapshot() == {**sim.initial_params, "ARMING_CHECK": 0.0}
@@ -191,7 +201,7 @@ def test_named_value_float_and_statustext_reach_the_vehicle(tmp_path):
             return super().receive(msg)
 
     async def body():
-        sim = Recording(sitl.load_scenario("moderate_turn"), seed=4)
+        sim = Recording(perfect("moderate_turn"), seed=4)
         async with SimServer(sim, endpoint=parse_endpoint("tcp:127.0.0.1:0"),
                              speedup=SPEEDUP) as server:
             stop = asyncio.Event()
@@ -199,7 +209,7 @@ def test_named_value_float_and_statustext_reach_the_vehicle(tmp_path):
             try:
                 res = await service.run(service.RunConfig(
                     endpoint=f"tcp:127.0.0.1:{server.port}", solve_period_s=1.0, nvf_hz=20.0,
-                    max_run_s=8.0))
+                    max_run_s=30.0))  # wall time: enough samples on a loaded machine too
                 # READY, or re-solving from READY when the run ended
                 assert res.state in (State.READY, State.SOLVING)
                 assert res.calibration is not None and res.calibration.status == "ok"
