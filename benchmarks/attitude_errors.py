@@ -4,7 +4,8 @@ Roll and pitch error (reported minus true) of the reference: mean, standard devi
 correlation time (the lag at which the autocorrelation of the error, less its mean, falls to
 1/e). The simulator's figures come from its own reference against its truth, for every
 scenario in configs/; a real ArduPilot SITL telemetry log (ATTITUDE against SIMSTATE, the
-simulator's truth, in the same log) is measured the same way when one is given.
+simulator's truth, in the same log; tests/data/sitl holds some) is measured the same way when
+one is given.
 
     .venv/bin/python benchmarks/attitude_errors.py [REAL_SITL.tlog ...]
 """
@@ -46,17 +47,21 @@ def simulated(name: str) -> list[tuple[float, float, float]]:
 
 
 def real(path: str) -> list[tuple[float, float, float]]:
+    """ATTITUDE against SIMSTATE of a real SITL tlog: each SIMSTATE is paired with the ATTITUDE
+    sent just before it (the same scheduler tick; SIMSTATE has no time of its own)."""
     from pymavlink import mavutil
     log = mavutil.mavlink_connection(path)
-    att, sim = [], []
+    pairs, last = [], None
     while (m := log.recv_match(type=["ATTITUDE", "SIMSTATE"])) is not None:
-        t = getattr(m, "_timestamp", 0.0)
-        (att if m.get_type() == "ATTITUDE" else sim).append((t, m.roll, m.pitch))
-    a, s = np.array(att), np.array(sim)
-    roll_true = np.interp(a[:, 0], s[:, 0], s[:, 1])
-    pitch_true = np.interp(a[:, 0], s[:, 0], s[:, 2])
-    return [stats(a[:, 0], np.degrees(a[:, 1] - roll_true)),
-            stats(a[:, 0], np.degrees(a[:, 2] - pitch_true))]
+        if m.get_type() == "ATTITUDE":
+            last = m
+        elif last is not None:
+            pairs.append((last.time_boot_ms / 1000.0, last.roll - m.roll, last.pitch - m.pitch))
+            last = None
+    p = np.array(pairs)
+    p = p[np.argsort(p[:, 0], kind="stable")]
+    return [stats(p[:, 0], np.degrees(np.arctan2(np.sin(p[:, 1]), np.cos(p[:, 1])))),
+            stats(p[:, 0], np.degrees(np.arctan2(np.sin(p[:, 2]), np.cos(p[:, 2]))))]
 
 
 def row(name: str, r: list[tuple[float, float, float]]) -> str:

@@ -124,8 +124,9 @@ def main() -> int:
     from live import main as live
 
     def attitude_errors() -> list[str]:  # the simulator's reference errors beside real SITL's
-        out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "attitude_errors.py")],
-                             capture_output=True, text=True, check=True, cwd=ROOT).stdout
+        real = sorted(str(p) for p in (ROOT / "tests" / "data" / "sitl").glob("*.tlog"))
+        out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "attitude_errors.py"),
+                              *real], capture_output=True, text=True, check=True, cwd=ROOT).stdout
         return out.strip().splitlines()
 
     def honesty() -> list[str]:  # randomised voyages: does the predicted error hold?
