@@ -129,6 +129,8 @@ def main() -> int:
                               *real], capture_output=True, text=True, check=True, cwd=ROOT).stdout
         return out.strip().splitlines()
 
+    from sitl_study import main as sitl_study
+
     def honesty() -> list[str]:  # randomised voyages: does the predicted error hold?
         out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "honesty.py"),
                               "--cases", os.environ.get("BENCH_HONESTY_CASES", "60")],
@@ -138,6 +140,7 @@ def main() -> int:
     steps += [("Attitude reference errors: simulator against real ArduPilot SITL",
                attitude_errors),
               ("Honesty: predicted against delivered heading error", honesty),
+              ("Calibration study on real ArduPilot SITL logs", sitl_study),
               ("Accuracy against the simulator's truth", accuracy),
               ("Local field against the chart", localfield),
               ("Live companion: CPU and latency", live)]
@@ -153,7 +156,7 @@ def main() -> int:
         print(f"\n## {title}\n", flush=True)
         rows = fn()
         sections.append((title, list(rows) if rows else []))
-        if fn not in (accuracy, localfield, live) and rows:
+        if fn not in (accuracy, localfield, live, sitl_study) and rows:
             print("\n".join(rows), flush=True)
     text = "# Benchmark results\n\nWritten by `make bench` (benchmarks/run.py).\n"
     for title, rows in sections:
