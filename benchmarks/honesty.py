@@ -38,6 +38,7 @@ from sitl.scenario import scenario_from_dict  # noqa: E402
 
 HOLDS_RATIO = 2.0
 NEVER_RATIO = 3.0
+LIMIT_DEG = 1.0  # --max-predicted-error-deg's default
 PROGRAMMES = ("full turn", "partial turn", "zigzag", "one heading")
 
 
@@ -194,7 +195,7 @@ def report(cases: list[Case]) -> list[str]:
     poor_accepted = [c for c in poor if c.status == "ok"]
     poor_bad = [c for c in poor_accepted if c.ratio > HOLDS_RATIO]
     refused = [c for c in cases if c.status == "insufficient"]
-    refused_needlessly = [c for c in refused if not c.geometry_poor]
+    refused_needlessly = [c for c in refused if c.delivered_deg <= LIMIT_DEG]
     errors = [c for c in cases if c.status == "error"]
     false_anomalies = [c for c in cases if c.anomalies]
     within = float(np.mean(ratios <= HOLDS_RATIO)) if len(ratios) else math.nan
@@ -214,7 +215,8 @@ def report(cases: list[Case]) -> list[str]:
         f"| one-heading cases | {len(poor)}: {len(poor) - len(poor_accepted)} refused, "
         f"{len(poor_accepted)} accepted, {len(poor_bad)} of those beyond {HOLDS_RATIO:.0f}× "
         "(goal 0) |",
-        f"| refused with enough geometry | {len(refused_needlessly)} |",
+        f"| refused though it delivers ≤ {LIMIT_DEG:g}° (the default limit) | "
+        f"{len(refused_needlessly)} of {len(refused)} refused |",
         f"| false anomalies | {len(false_anomalies)} (goal 0) |",
         f"| errors (exit 2) | {len(errors)} |",
     ]
