@@ -189,26 +189,66 @@ def dropped_rotation_cost_deg(s: Array, model: PoissonModel, field_ned_mG: Array
     return worst
 
 
+def correction_params(index: int, matrix: Array, offsets_mG: Array) -> dict[str, float]:
+    """COMPASS_SCALE/DIA/ODI/OFS of compass ``index`` realising ``c = A (O r + OFS)`` with the
+    symmetric ``A = SCALE·W``: SCALE = trace(A)/3 (within ArduPilot's bounds), W = A/SCALE."""
+    n = names(index)
+    scale = float(np.clip(np.trace(matrix) / 3.0, MIN_SCALE, MAX_SCALE))
+    w = np.asarray(matrix, float) / scale
+    params: dict[str, float] = {n["scale"]: scale}
+    for i, a in enumerate("XYZ"):
+        params[n["ofs"] + a] = float(offsets_mG[i])
+        params[n["dia"] + a] = float(w[i, i])
+    params[n["odi"] + "X"], params[n["odi"] + "Y"], params[n["odi"] + "Z"] = (
+        float(w[0, 1]), float(w[0, 2]), float(w[1, 2]))
+    return params
+
+
+def offsets_warning(index: int, offsets_mG: Array, current: Mapping[str, float],
+                    offsets_max_mG: float | None = None) -> str | None:
+    """AP_Arming compares the length of the offset vector with COMPASS_OFFS_MAX."""
+    limit = offsets_max_mG if offsets_max_mG is not None else float(
+        current.get("COMPASS_OFFS_MAX", OFFSETS_MAX_DEFAULT))
+    size = float(np.linalg.norm(offsets_mG))
+    if size > limit:
+        return (f"compass {index}: offsets |{size:.0f}| mG exceed COMPASS_OFFS_MAX {limit:.0f}: "
+                "ArduPilot would refuse to arm")
+    return None
+
+
+def free_custom_rotation(index: int, current: Mapping[str, float]) -> int | None:
+    """The custom rotation compass ``index`` may take: its own, else one no other uses."""
+    rot = int(current.get(names(index)["orient"], 0))
+    if rot in CUSTOM_ROTATIONS and int(current.get(names(index)["external"], 1)) != 0:
+        return rot
+    used = {int(current.get(names(i)["orient"], 0)) for i in (1, 2, 3) if i != index}
+    used |= {int(current.get("AHRS_ORIENTATION", 0))}
+    return next((c for c in CUSTOM_ROTATIONS if c not in used), None)
+
+
 def split_params(model: PoissonModel, index: int, current: Mapping[str, float],
                  field_ned_mG: ArrayLike, max_dropped_heading_deg: float = 0.05,
-                 offsets_max_mG: float | None = None) -> ParamSolution:
+                 offsets_max_mG: float | None = None, write_rotation: bool | None = None,
+                 force_external: bool = False) -> ParamSolution:
     """Total COMPASS_* values that make the vehicle publish ``B`` given ``r_b = (I+F) B + M``.
 
     ``model`` lives in the body-aligned frame of the *current* orientation (as recovered by
     :meth:`CompassCorrection.undo_to_body`); ``current`` are the vehicle's parameters now.
+    ``write_rotation``: write R as a custom orientation (None: when dropping it costs more than
+    ``max_dropped_heading_deg``); ``force_external``: an internal compass may be made external
+    (COMPASS_EXTERNn = 2), whose COMPASS_ORIENTn then replaces AHRS_ORIENTATION for it.
     COMPASS_DEV_ID is never part of the result.
     """
     n = names(index)
     s, r = polar_split(model)
     angle = math.degrees(frames.rotation_angle(r))
     cost = dropped_rotation_cost_deg(s, model, np.asarray(field_ned_mG, float))
-    keep = cost > max_dropped_heading_deg
+    keep = cost > max_dropped_heading_deg if write_rotation is None else write_rotation
     warnings: list[str] = []
     orient_name, rot = orientation_param(index, current)
-    used = {int(current.get(names(i)["orient"], 0)) for i in (1, 2, 3) if i != index}
-    slot = rot if rot in CUSTOM_ROTATIONS else next(
-        (c for c in CUSTOM_ROTATIONS if c not in used), None)
-    if keep and orient_name == "AHRS_ORIENTATION":
+    slot = free_custom_rotation(index, current)
+    internal = orient_name == "AHRS_ORIENTATION"
+    if keep and internal and not force_external:
         keep = False  # it would rotate the whole board, IMU included
         warnings.append(f"compass {index} is internal (orientation from AHRS_ORIENTATION): "
                         f"its {angle:.2f}° soft-iron rotation is dropped (costs {cost:.2f}°)")
@@ -216,33 +256,35 @@ def split_params(model: PoissonModel, index: int, current: Mapping[str, float],
         keep = False
         warnings.append(f"compass {index}: both custom rotations are taken by other compasses: "
                         f"its {angle:.2f}° soft-iron rotation is dropped (costs {cost:.2f}°)")
-    scale = float(np.clip(np.trace(s) / 3.0, MIN_SCALE, MAX_SCALE))
-    w = s / scale
-    params: dict[str, float] = {n["scale"]: scale}
+    ofs = -r @ model.hard_iron_mG if keep else -model.hard_iron_mG
+    params = correction_params(index, s, ofs)
     if keep:
-        ofs = -r @ model.hard_iron_mG
-        total = r @ rotation_matrix(rot, current)
+        assert slot is not None
+        total = r @ rotation_matrix(rot, current)  # O_new = R O_now (external: no board term)
         roll, pitch, yaw = (math.degrees(float(a)) for a in frames.dcm_to_euler(total))
         k = slot - 100
-        params.update({orient_name: float(slot), "CUST_ROT_ENABLE": 1.0,
+        params.update({n["orient"]: float(slot), "CUST_ROT_ENABLE": 1.0,
                        f"CUST_ROT{k}_ROLL": roll, f"CUST_ROT{k}_PITCH": pitch,
                        f"CUST_ROT{k}_YAW": yaw})
-    else:
-        ofs = -model.hard_iron_mG
-    for i, a in enumerate("XYZ"):
-        params[n["ofs"] + a] = float(ofs[i])
-        params[n["dia"] + a] = float(w[i, i])
-    params[n["odi"] + "X"], params[n["odi"] + "Y"], params[n["odi"] + "Z"] = (
-        float(w[0, 1]), float(w[0, 2]), float(w[1, 2]))
-    limit = offsets_max_mG if offsets_max_mG is not None else float(
-        current.get("COMPASS_OFFS_MAX", OFFSETS_MAX_DEFAULT))
-    if np.linalg.norm(ofs) > limit:  # AP_Arming compares the length of the offset vector
-        warnings.append(f"compass {index}: offsets |{np.linalg.norm(ofs):.0f}| mG exceed "
-                        f"COMPASS_OFFS_MAX {limit:.0f}: ArduPilot would refuse to arm")
+        if internal:
+            params[n["external"]] = 2.0  # forced external: auto-detection leaves it alone
+            warnings.append(f"compass {index} is made external (COMPASS_EXTERN"
+                            f"{'AL' if index == 1 else index} = 2) so that COMPASS_ORIENT"
+                            f"{'' if index == 1 else index} can hold its rotation: a later "
+                            "AHRS_ORIENTATION change no longer turns this compass")
+    too_big = offsets_warning(index, ofs, current, offsets_max_mG)
+    if too_big:
+        warnings.append(too_big)
     if keep:
         warnings.append(f"compass {index}: soft iron includes a {angle:.2f}° rotation; written "
                         f"as custom orientation, which takes effect after a reboot")
     return ParamSolution(index, params, angle, keep, 0.0 if keep else cost, keep, tuple(warnings))
+
+
+def truncate_int16(values_mG: ArrayLike) -> Array:
+    """What a RAW_IMU / SCALED_IMU2/3 field carries: the float truncated toward zero (the C
+    conversion to int16_t in GCS_MAVLINK::send_raw_imu), saturated to the int16 range."""
+    return np.clip(np.trunc(np.asarray(values_mG, dtype=float)), -32768.0, 32767.0)
 
 
 # --- parameter files -------------------------------------------------------------------------

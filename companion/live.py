@@ -84,6 +84,7 @@ class Heading:
     horizontal_mG: float = math.nan
     vertical_mG: float = math.nan
     inclination_deg: float = math.nan
+    vehicle_error_deg: float = math.nan  # what ArduPilot will show with the parameters proposed
 
 
 def message_time_s(msg: Any) -> float | None:
@@ -357,7 +358,8 @@ class Collector:
         horizontal, vertical = float(np.hypot(lvl[0], lvl[1])), float(lvl[2])
         return [Heading(index, t, mag_deg, true_deg, decl, predicted, r is not None,
                         float(np.hypot(predicted, decl_sigma)), float(np.linalg.norm(body)),
-                        horizontal, vertical, math.degrees(math.atan2(vertical, horizontal)))]
+                        horizontal, vertical, math.degrees(math.atan2(vertical, horizontal)),
+                        r.vehicle_error_deg if r is not None else math.nan)]
 
     def _result(self, index: int):
         if self.calibration is None or self.calibration.status != "ok":

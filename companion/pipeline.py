@@ -24,6 +24,7 @@ from companion.estimation.localfield import (ANOMALY_TERMS, FieldAnomaly, Measur
                                              estimable_anomalies, fit_joint, measured_field,
                                              vehicle_model)
 from companion.estimation.yawfree import fit_yaw_free, fit_yaw_free_joint
+from companion.vehicle_params import VehicleOutcome, choose
 from companion.samples import (CompassSamples, ParamTimeline, YawTrack, align, thinned,
                                with_lag)
 from companion.sources import LogData, LogError, MagStream
@@ -52,6 +53,7 @@ class Settings:
     local_field: str = "auto"  # one of LOCAL_FIELD: estimate the chart's error, or trust it
     known_scale: bool = False  # the magnetometer's gain is trusted: the intensity is estimable
     reference_heading_error_deg: float = 0.1  # σ of the true-heading reference, per sample
+    force_external: bool = False  # an internal compass may be made external for its rotation
 
 
 REFERENCES = ("auto", "attitude", "gps-yaw", "gyrocompass", "none")
@@ -96,10 +98,19 @@ class CompassResult:
     heading_rms_before_deg: float
     heading_rms_after_deg: float
     status: str  # "ok" or "insufficient"
+    vehicle: VehicleOutcome | None = None  # what the vehicle gets, and the error it will show
+    status_reason: str = ""  # why the status is not "ok"
 
     @property
     def index(self) -> int:
         return self.samples.index
+
+    @property
+    def vehicle_error_deg(self) -> float:
+        """Predicted heading error ArduPilot will show (1σ): with the parameters proposed, or
+        with its current ones where they are kept; the fit's own figure without a plan."""
+        return self.vehicle.predicted_heading_error_deg if self.vehicle is not None \
+            else self.observability.predicted_heading_error_deg
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,13 +186,6 @@ class CompassFit:
     field_ned_mG: Array  # (3,) mean local field over the samples
     anomaly: FieldAnomaly
 
-    @property
-    def rotation_cost_deg(self) -> float:
-        """Heading the soft-iron rotation would cost if dropped (decides who gets CUST_ROT)."""
-        m = vehicle_model(self.fit.model, self.anomaly.declination_deg)  # what is written
-        s, r = ardupilot.polar_split(m)
-        return ardupilot.dropped_rotation_cost_deg(s, m, self.field_ned_mG)
-
 
 def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
                 current: dict[str, float], chart: geomag.EarthField | None = None) -> CompassFit:
@@ -250,18 +254,10 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
     return CompassFit(s, fit, obs, budget, mean_field, anomaly)
 
 
-def parameters(cf: CompassFit, current: dict[str, float], settings: Settings
-               ) -> ardupilot.ParamSolution:
-    """The ArduPilot parameters of a fitted compass, given the others' (``current``).
-    ArduPilot adds its own (chart) declination: what it gets is referred to the chart."""
-    return ardupilot.split_params(vehicle_model(cf.fit.model, cf.anomaly.declination_deg),
-                                  cf.samples.index, current, cf.field_ned_mG,
-                                  settings.max_dropped_rotation_deg)
-
-
 def realise(cf: CompassFit, current: dict[str, float], solution: ardupilot.ParamSolution,
             settings: Settings, measured: bool = True,
-            chart_declination_sigma_deg: float = float("nan")) -> CompassResult:
+            chart_declination_sigma_deg: float = float("nan"),
+            outcome: VehicleOutcome | None = None) -> CompassResult:
     """Deviation coefficients, card, headings and measured field of a fitted compass with its
     parameters ``solution`` (chosen while the others' were ``current``);
     ``chart_declination_sigma_deg``: the field model's own (WMM error model)."""
@@ -302,26 +298,30 @@ def realise(cf: CompassFit, current: dict[str, float], solution: ardupilot.Param
     decl_sigma = cf.anomaly.declination_sigma_deg if "declination" in cf.anomaly.estimated \
         else chart_declination_sigma_deg
     true_error = float(np.hypot(cf.observability.predicted_heading_error_deg, decl_sigma))
+    why = "" if ok else (f"predicted heading error {cf.observability.predicted_heading_error_deg:.3f}"
+                         f"° above {settings.max_predicted_error_deg:g}°")
+    if ok and outcome is not None and \
+            outcome.predicted_heading_error_deg > settings.max_predicted_error_deg:
+        ok, why = False, (f"on the vehicle {outcome.predicted_heading_error_deg:.3f}° predicted "
+                          f"({outcome.method}, {outcome.decision}) above "
+                          f"{settings.max_predicted_error_deg:g}°")
     return CompassResult(s, fit, cf.observability, cf.budget, solution, coef, card,
                          frames.wrap_360(hdg_raw), frames.wrap_360(hdg_vehicle),
                          frames.wrap_360(hdg_comp), ref, decl, cf.anomaly, mfield,
                          float(decl_sigma), true_error, _rms(dev_before[used]),
-                         _rms(dev_after[used]), "ok" if ok else "insufficient")
+                         _rms(dev_after[used]), "ok" if ok else "insufficient", outcome, why)
 
 
 def realise_all(fits: list[CompassFit], current: dict[str, float], settings: Settings,
                 measured: bool = True, chart_declination_sigma_deg: float = float("nan")
                 ) -> list[CompassResult]:
-    """Parameters for every compass; ArduPilot has two custom rotations, so the compasses whose
-    soft-iron rotation costs most heading get them first. Then the rest, side by side."""
-    planned = dict(current)
-    plans = {}
-    for cf in sorted(fits, key=lambda f: -f.rotation_cost_deg):
-        solution = parameters(cf, planned, settings)
-        plans[cf.samples.index] = (dict(planned), solution)
-        planned.update(solution.params)
-    return per_compass(lambda cf: realise(cf, *plans[cf.samples.index], settings, measured,
-                                          chart_declination_sigma_deg), fits)
+    """Parameters for every compass by the heading the vehicle will show
+    (:func:`companion.vehicle_params.choose`: the custom rotations to whom they gain most, the
+    current calibration kept where the new one is not better). Then the rest, side by side."""
+    plans = choose(fits, current, settings, measured)
+    return per_compass(lambda cf: realise(cf, *plans[cf.samples.index][:2], settings, measured,
+                                          chart_declination_sigma_deg,
+                                          plans[cf.samples.index][2]), fits)
 
 
 def calibrate_samples(samples: list[CompassSamples], params: dict[str, float],

@@ -490,10 +490,10 @@ def _result_name(result: int) -> str:
 # --- inputs ------------------------------------------------------------------------------------
 
 def load_push_params(path: Path, *, force: bool = False) -> dict[str, float]:
-    """Parameters of a calibration.json (all compasses' ``ardupilot_params``) or a .param file.
-
-    A calibration whose ``status`` is not "ok" raises :class:`PushRefused` unless ``force``.
-    """
+    """Parameters of a calibration.json (the ``ardupilot_params`` of each compass to change) or
+    a .param file. Compass by compass: one that keeps its current calibration (``vehicle``
+    ``decision`` "keep") or whose own ``status`` is not "ok" is left alone (said in the log);
+    :class:`PushRefused` when none is left, unless ``force`` (which pushes the not-ok ones)."""
     if path.suffix.lower() != ".json":
         return ardupilot.read_param_file(path)
     try:
@@ -507,19 +507,32 @@ def load_push_params(path: Path, *, force: bool = False) -> dict[str, float]:
     if not isinstance(compasses, list) or not compasses:
         raise PushInputError(f"{path}: no \"compasses\" list: not a calibration.json")
     status = data.get("status")
-    if status != "ok" and not force:
-        raise PushRefused(f"{path}: calibration status is {status!r}, not 'ok' "
-                          "(--force pushes it anyway)")
     out: dict[str, float] = {}
+    left: list[str] = []
     for k, compass in enumerate(compasses):
         params = compass.get("ardupilot_params") if isinstance(compass, dict) else None
         if not isinstance(params, dict):
             raise PushInputError(f"{path}: compasses[{k}] has no \"ardupilot_params\"")
+        which = f"compass {compass.get('index', k + 1)}"
+        vehicle = compass.get("vehicle") if isinstance(compass.get("vehicle"), dict) else {}
+        if vehicle.get("decision") == "keep":
+            left.append(f"{which}: keeps its current calibration")
+            continue
+        own = compass.get("status", status)
+        if own != "ok" and not force:
+            why = compass.get("status_reason")
+            left.append(f"{which}: status {own!r}" + (f" ({why})" if why else ""))
+            continue
         for name, value in params.items():
             if not isinstance(value, (int, float)) or isinstance(value, bool) \
                     or not math.isfinite(value):
                 raise PushInputError(f"{path}: {name} = {value!r} is not a finite number")
             out[str(name).upper()] = float(value)
+    for why in left:
+        log.warning("left alone: %s", why)
+    if not out and left:
+        raise PushRefused(f"{path}: nothing to push: " + "; ".join(left) + (
+            "" if status == "ok" else " (--force pushes a compass that is not ok)"))
     if not out:
         raise PushInputError(f"{path}: no parameters to push")
     return out

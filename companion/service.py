@@ -32,6 +32,7 @@ from companion.link.params import ParamClient
 from companion.live import Collector, Heading, Progress, State
 from companion.pipeline import Calibration, Settings
 from companion.samples import CompassSamples, SampleReservoir
+from companion.vehicle_params import push_selection
 
 log = logging.getLogger(__name__)
 
@@ -227,7 +228,8 @@ class Service:
             for name, value in ((f"HDG_MAG{h.index}", h.heading_mag_deg),
                                 (f"HDG_TRUE{h.index}", h.heading_true_deg),
                                 (f"HDG_ERR{h.index}", h.predicted_error_deg),
-                                (f"HDG_TERR{h.index}", h.true_error_deg)):
+                                (f"HDG_TERR{h.index}", h.true_error_deg),
+                                (f"HDG_VERR{h.index}", h.vehicle_error_deg)):
                 with contextlib.suppress(Exception):
                     self.link.send_nowait(self.link.mav.named_value_float_encode(
                         boot_ms, name.encode(), float(value)))
@@ -245,6 +247,7 @@ class Service:
                  "heading_true_deg": x.heading_true_deg,
                  "predicted_error_deg": x.predicted_error_deg,
                  "true_error_deg": x.true_error_deg, "declination_deg": x.declination_deg,
+                 "vehicle_error_deg": x.vehicle_error_deg,
                  "field_total_mG": x.total_mG, "field_horizontal_mG": x.horizontal_mG,
                  "field_vertical_mG": x.vertical_mG, "inclination_deg": x.inclination_deg,
                  "calibrated": x.calibrated}
@@ -298,16 +301,18 @@ class Service:
     def pushable(self, cal: Calibration) -> bool:
         if cal.reference.circular:
             return False  # never push a fit learnt from the compass's own heading
-        return all(r.observability.predicted_heading_error_deg <= self.cfg.push_limit_deg
-                   and r.observability.heading_span_deg >= self.cfg.push_min_span_deg
-                   for r in cal.compasses)
+        if not all(r.observability.heading_span_deg >= self.cfg.push_min_span_deg
+                   for r in cal.compasses):
+            return False  # the swing first; then compass by compass by the vehicle's figure
+        return bool(push_selection(cal.compasses, self.cfg.push_limit_deg)[0])
 
     async def do_push(self, cal: Calibration) -> None:
-        from companion.outputs.report import all_params
         from companion.push import push
 
         self.set_state(State.PUSHING)
-        wanted = all_params(cal)
+        wanted, left = push_selection(cal.compasses, self.cfg.push_limit_deg)
+        for why in left:
+            self.say(f"push leaves {why}")
         result = await push(self.link, wanted, backup_dir=self.cfg.backup_dir,
                             reboot=self.cfg.reboot, client=self.params)
         self.push_status = str(result.status)

@@ -18,7 +18,9 @@ Behaviour copied from ArduPilot (GCS_Common, GCS_Param, GCS_MAVLink_Parameters, 
   param_index 65535 (-1);
 - compass: the published field is ``CompassCorrection.apply(r_s)`` with the current offsets,
   DIA/ODI and SCALE but with the orientation-related parameters (COMPASS_ORIENTn,
-  COMPASS_EXTERNAL/EXTERNn, AHRS_ORIENTATION, CUST_ROT*) as they were at boot; all-zero
+  AHRS_ORIENTATION, CUST_ROT*) as they were at boot (an external compass takes COMPASS_ORIENTn
+  alone, an internal one AHRS_ORIENTATION alone: AP_Compass_Backend::rotate_field); at boot
+  the drivers set COMPASS_EXTERNn to what they detect unless it is 2 (forced); all-zero
   COMPASS_DIAn_* read back as 1 after boot; COMPASS_AUTODEC sets COMPASS_DEC at boot;
 - EKF yaw: with ``yaw_source = "compass"`` (EK3_SRC1_YAW 1) the yaw is pulled towards the
   tilt-compensated heading of the primary compass plus COMPASS_DEC by a first-order filter
@@ -372,6 +374,13 @@ class Simulator:
         self._boot_us = origin_us
         if not first:
             self.params.set("STAT_BOOTCNT", self.params["STAT_BOOTCNT"] + 1)
+        else:  # what the drivers detect: internal (0) or external (1)
+            self._detected_external = {c.index: self.params[compass_param_names(c.index)[
+                "external"]] != 0 for c in self.compasses}
+        for index, external in self._detected_external.items():
+            name = compass_param_names(index)["external"]
+            if self.params[name] != 2:  # AP_Compass_Backend::set_external: 2 is the user's
+                self.params.set(name, float(external))
         sysid = int(self.params["SYSID_THISMAV"])
         self._mav.srcSystem = sysid if 1 <= sysid <= 255 else 1
         self._boot_params = {n: self.params[n] for n, d in PARAM_DEFS.items() if d.boot}

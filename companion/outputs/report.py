@@ -34,6 +34,9 @@ def _compass_json(r: CompassResult) -> dict[str, Any]:
         "hard_iron_mG": [_num(v, 3) for v in r.fit.model.hard_iron_mG],
         "ardupilot_params": {k: float(ardupilot.format_param_value(v))
                              for k, v in sorted(r.solution.params.items())},
+        "status_reason": r.status_reason or None,
+        "vehicle_predicted_heading_error_deg": _num(r.vehicle_error_deg, 4),
+        "vehicle": _vehicle_json(r),
         "ardupilot_split": {
             "rotation_deg": _num(r.solution.rotation_deg, 4),
             "rotation_kept": r.solution.rotation_kept,
@@ -90,6 +93,39 @@ def _compass_json(r: CompassResult) -> dict[str, Any]:
         "true_heading_error_deg": _num(r.true_heading_error_deg, 4),
         "declination_sigma_deg": _num(r.declination_sigma_deg, 4),
     }
+
+
+def _vehicle_json(r: CompassResult) -> dict[str, Any] | None:
+    v = r.vehicle
+    if v is None:
+        return None
+
+    def err(e: Any) -> dict[str, Any]:
+        return {"predicted_heading_error_deg": _num(e.predicted_deg, 4),
+                "published_heading_error_deg": _num(e.published_deg, 4),
+                "unheld_heading_rms_deg": _num(e.written_deg, 4),
+                "unheld_heading_max_deg": _num(e.max_deg, 4)}
+
+    return {"decision": v.decision, "reason": v.reason, "method": v.method,
+            "predicted_heading_error_deg": _num(v.predicted_heading_error_deg, 4),
+            "fit_heading_sigma_deg": _num(v.new.fit_sigma_deg, 4),
+            "new": err(v.new), "current": err(v.current),
+            "rotation_gain_deg": _num(v.rotation_gain_deg, 4),
+            "proposed_params": {k: float(ardupilot.format_param_value(x))
+                                for k, x in sorted(v.proposed.items())}}
+
+
+def vehicle_line(r: CompassResult) -> str:
+    """One summary line: what the vehicle gets and the heading error it will show."""
+    v = r.vehicle
+    if v is None:
+        return ""
+    if v.decision == "keep":
+        return (f"  on the vehicle: KEEP the current calibration ({v.reason}); "
+                f"{v.predicted_heading_error_deg:.3f}° predicted")
+    return (f"  on the vehicle: {v.method}, {v.predicted_heading_error_deg:.3f}° predicted "
+            f"(now {v.current.predicted_deg:.3f}°; from the int16 messages "
+            f"{v.new.published_deg:.3f}°)")
 
 
 def _measured_json(r: CompassResult) -> dict[str, Any]:
@@ -196,6 +232,8 @@ def deviation_text(cal: Calibration) -> str:
         buf.write(f"\nCompass {r.index} ({r.samples.message})\n"
                   f"Coefficients (vessel paper (3)): A {c.A:+.2f}  B {c.B:+.2f}  C {c.C:+.2f}  "
                   f"D {c.D:+.2f}  E {c.E:+.2f}\n")
+        if r.vehicle is not None:
+            buf.write(vehicle_line(r).strip() + "\n")
         buf.write("  heading | before  | after   | measured before | measured after\n")
         card = r.card
         for i, h in enumerate(card.heading_deg):
@@ -510,9 +548,10 @@ def summary(cal: Calibration, paths: dict[str, Path] | None = None) -> str:
                          f", declination {mf['declination_deg']:+.2f}°"
                          if mf["declination_deg"] is not None else "")
                      + f"; true heading error {r.true_heading_error_deg:.3f}° predicted")
-        if not r.solution.rotation_kept:
-            lines.append(f"  soft-iron rotation {r.solution.rotation_deg:.3f}° dropped "
-                         f"(costs ≤ {r.solution.dropped_rotation_heading_deg:.3f}° heading)")
+        if r.vehicle is not None:
+            lines.append(vehicle_line(r))
+        if r.status_reason:
+            lines.append(f"  not ok: {r.status_reason}")
     if paths:
         lines.append("Wrote " + ", ".join(str(p) for p in paths.values()))
     return "\n".join(lines)

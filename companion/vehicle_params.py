@@ -1,0 +1,164 @@
+"""The parameters each compass gets on the vehicle, chosen by the heading ArduPilot will show.
+
+Per compass two candidates (:mod:`companion.estimation.vehicle`):
+
+- *custom rotation*: the polar split ``(I+F)⁻¹ = S R`` with R written as COMPASS_ORIENTn =
+  101/102 (CUST_ROTk_*, a reboot); exact up to int16. An internal compass can take it only made
+  external (COMPASS_EXTERNn = 2, ``Settings.force_external``), since ArduPilot gives an internal
+  compass AHRS_ORIENTATION and never COMPASS_ORIENTn (AP_Compass_Backend::rotate_field);
+- *symmetric fit*: OFS and SCALE·DIA/ODI fitted directly to the heading the vehicle will show
+  at the orientation it has now (no reboot).
+
+ArduPilot has two custom rotations: they go to the compasses where the rotation gains most
+vehicle heading (and more than ``max_dropped_rotation_deg``). Then the do-no-harm rule: the
+current calibration is judged on the same fit, and a compass whose new set is not better beyond
+the fit's uncertainty keeps its calibration (no parameter of it is proposed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from collections.abc import Iterable
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from companion import ardupilot, frames
+from companion.estimation import vehicle
+from companion.estimation.localfield import vehicle_model
+
+if TYPE_CHECKING:
+    from companion.pipeline import CompassFit, CompassResult, Settings
+
+
+@dataclass(frozen=True)
+class VehicleOutcome:
+    """What compass ``index`` gets on the vehicle, and the heading error it will show there."""
+
+    method: str  # "custom rotation", "custom rotation, forced external", "symmetric fit"
+    decision: str  # "change" or "keep" (the current calibration)
+    reason: str
+    new: vehicle.VehicleError  # of the proposed parameters
+    current: vehicle.VehicleError  # of the vehicle's parameters now, on the same fit
+    proposed: dict[str, float] = field(default_factory=dict)  # even when kept (for the record)
+    rotation_gain_deg: float = 0.0  # vehicle heading a custom rotation gains over symmetric
+
+    @property
+    def predicted_heading_error_deg(self) -> float:
+        """(V3) of what the vehicle will have: the new set if changed, else the current one."""
+        return (self.new if self.decision == "change" else self.current).predicted_deg
+
+
+@dataclass(frozen=True, eq=False)
+class _Candidates:
+    cf: "CompassFit"
+    grid: vehicle.Grid
+    written: "object"  # the model written (PoissonModel)
+    symmetric: ardupilot.ParamSolution
+    exact_gain_deg: float  # nan when no exact candidate is possible at all
+
+
+def _written_model(cf: "CompassFit", current: dict[str, float], measured: bool):
+    """The model to realise: the fit's, referred to the chart's declination, with what the data
+    barely see held as the vehicle has it (without a heading reference: the rotation about
+    the vertical)."""
+    m = cf.fit.model
+    if not measured:
+        held = ardupilot.CompassCorrection.from_params(cf.samples.index, current).implied_model()
+        m = vehicle.without_vertical_rotation(m, held)
+    return vehicle_model(m, cf.anomaly.declination_deg)
+
+
+def _error(cf: "CompassFit", grid: vehicle.Grid, params: dict[str, float],
+           now: ardupilot.CompassCorrection) -> vehicle.VehicleError:
+    corr = ardupilot.CompassCorrection.from_params(cf.samples.index, params)
+    return vehicle.predict(corr, cf.fit.model, now.orientation, cf.field_ned_mG, grid,
+                           cf.observability.predicted_heading_error_deg,
+                           cf.anomaly.declination_deg)
+
+
+def _symmetric(cf: "CompassFit", grid: vehicle.Grid, written, current: dict[str, float]
+               ) -> ardupilot.ParamSolution:
+    index = cf.samples.index
+    sym = vehicle.fit_symmetric(written, cf.field_ned_mG, grid)  # written: chart-referred
+    params = ardupilot.correction_params(index, sym.matrix, sym.offsets_mG)
+    _, r = ardupilot.polar_split(written)
+    warn = ardupilot.offsets_warning(index, sym.offsets_mG, current)
+    return ardupilot.ParamSolution(index, params, float(np.degrees(
+        frames.rotation_angle(r))), False, 0.0, False, (warn,) if warn else ())
+
+
+def _exact(cf: "CompassFit", written, planned: dict[str, float], settings: "Settings"
+           ) -> ardupilot.ParamSolution | None:
+    sol = ardupilot.split_params(written, cf.samples.index, planned, cf.field_ned_mG,
+                                 write_rotation=True, force_external=settings.force_external)
+    return sol if sol.rotation_kept else None
+
+
+def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Settings",
+           measured: bool = True
+           ) -> dict[int, tuple[dict[str, float], ardupilot.ParamSolution, VehicleOutcome]]:
+    """Per compass index: (the parameters the others' plan leaves, the solution to write — no
+    parameters when the current calibration is kept —, its vehicle outcome)."""
+    cands = []
+    for cf in fits:
+        grid = vehicle.Grid.of(cf.samples.roll_rad, cf.samples.pitch_rad)
+        written = _written_model(cf, current, measured)
+        now = ardupilot.CompassCorrection.from_params(cf.samples.index, current)
+        sym = _symmetric(cf, grid, written, current)
+        exact = _exact(cf, written, current, settings)
+        gain = float("nan") if exact is None else (
+            _error(cf, grid, {**current, **sym.params}, now).written_deg
+            - _error(cf, grid, {**current, **exact.params}, now).written_deg)
+        cands.append(_Candidates(cf, grid, written, sym, gain))
+    planned = dict(current)
+    out = {}
+    for c in sorted(cands, key=lambda c: -np.nan_to_num(c.exact_gain_deg, nan=-np.inf)):
+        index = c.cf.samples.index
+        now = ardupilot.CompassCorrection.from_params(index, planned)
+        solution, method = c.symmetric, "symmetric fit"
+        if c.exact_gain_deg > settings.max_dropped_rotation_deg:
+            exact = _exact(c.cf, c.written, planned, settings)
+            if exact is not None:
+                solution = exact
+                method = "custom rotation" + (", forced external" if any(
+                    k.startswith("COMPASS_EXTERN") for k in exact.params) else "")
+        new = _error(c.cf, c.grid, {**planned, **solution.params}, now)
+        cur = _error(c.cf, c.grid, planned, now)
+        decision, reason = vehicle.decide(cur, new)
+        outcome = VehicleOutcome(method, decision, reason, new, cur, dict(solution.params),
+                                 float(np.nan_to_num(c.exact_gain_deg)))
+        if method == "symmetric fit" and np.isfinite(c.exact_gain_deg) \
+                and c.exact_gain_deg > settings.max_dropped_rotation_deg:
+            solution = replace(solution, warnings=(*solution.warnings, (
+                f"compass {index}: both custom rotations went to compasses that gain more: "
+                f"its rotation would have gained {c.exact_gain_deg:.2f}° on the vehicle")))
+        if decision == "keep":
+            solution = replace(solution, params={}, rotation_kept=False, needs_reboot=False,
+                               warnings=())
+        out[index] = (dict(planned), solution, outcome)
+        planned.update(solution.params)
+    return out
+
+
+def push_selection(compasses: Iterable["CompassResult"], limit_deg: float
+                   ) -> tuple[dict[str, float], list[str]]:
+    """What a live push writes, compass by compass by the vehicle's own figure: the parameters
+    of each compass that is ok, changes, and is predicted within ``limit_deg`` on the vehicle;
+    and one line per compass left alone, saying why."""
+    wanted: dict[str, float] = {}
+    left = []
+    for r in compasses:
+        v = r.vehicle
+        figure = v.predicted_heading_error_deg if v is not None \
+            else r.observability.predicted_heading_error_deg
+        if v is not None and v.decision == "keep":
+            left.append(f"compass {r.index}: keeps its current calibration ({v.reason})")
+        elif r.status != "ok":
+            left.append(f"compass {r.index}: {r.status_reason or r.status}")
+        elif figure > limit_deg:
+            left.append(f"compass {r.index}: {figure:.3f}° predicted on the vehicle, above the "
+                        f"push limit {limit_deg:g}°")
+        else:
+            wanted.update(r.solution.params)
+    return wanted, left
