@@ -6,16 +6,20 @@ AP_Compass (AP_Compass_Backend::rotate_field then ::correct_field) turns a senso
 
     c = W @ (SCALE * (O @ r + OFS))          (+ motor term, not modelled: COMPASS_MOT* = 0)
 
-``O`` is the orientation (COMPASS_ORIENTn for an external compass, AHRS_ORIENTATION for an
-internal one; 101/102 are the custom rotations CUST_ROT1/2_ROLL/PITCH/YAW, read at boot),
+``O`` is the orientation: COMPASS_ORIENTn alone for an external compass, AHRS_ORIENTATION alone
+for an internal one, never composed (AP_Compass_Backend::rotate_field; the drivers set
+COMPASS_EXTERNn at boot unless it is 2, "forced external", so an internal compass takes
+COMPASS_ORIENTn only with 2, and then no longer follows AHRS_ORIENTATION); 101/102 are the
+custom rotations CUST_ROT1/2_ROLL/PITCH/YAW, read at boot,
 ``SCALE`` is ignored outside [1/1.5, 1.5] (the default 0 included), and ``W`` is the symmetric
 matrix of COMPASS_DIAn_* (diagonal; all zero means 1) and COMPASS_ODIn_* (XY, XZ, YZ).
 
 The Poisson model is fitted in the body-aligned raw frame ``r_b = O @ r`` (the frame the vehicle
 already believes is the body). A fitted model ``r_b = (I + F) B + M`` is realised by the polar
 split ``(I + F)^-1 = S @ R`` (S symmetric positive definite, R a rotation):
-SCALE = trace(S)/3, W = S / SCALE, and either R is dropped (OFS = -M, costing the heading error
-reported) or the orientation becomes the custom rotation ``R @ O`` with OFS = -R @ M.
+SCALE = trace(S)/3, W = S / SCALE, and the orientation becomes the custom rotation ``R @ O``
+with OFS = -R @ M; where R cannot be written, :mod:`companion.estimation.vehicle` fits OFS and
+SCALE·W directly to the heading the vehicle will show (:mod:`companion.vehicle_params`).
 """
 
 from __future__ import annotations

@@ -76,6 +76,10 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-dropped-rotation-deg", type=_positive, default=0.05,
                    help="drop the soft-iron rotation when it costs less heading than this, "
                         "else write a custom orientation (default 0.05)")
+    g.add_argument("--force-external", action="store_true",
+                   help="an internal compass whose soft-iron rotation matters is made external "
+                        "(COMPASS_EXTERNn = 2) so that a custom COMPASS_ORIENTn holds it exactly "
+                        "(a reboot; a later AHRS_ORIENTATION change no longer turns it)")
     g.add_argument("--reference", choices=("auto", "attitude", "gps-yaw", "gyrocompass", "none"),
                    default="auto",
                    help="heading reference: auto picks a trusted EKF yaw, else dual-antenna GPS "
@@ -108,7 +112,8 @@ def settings_from(args: argparse.Namespace) -> Settings:
                     field_model=args.field_model, position=args.position,
                     decimal_year=args.date, reference=args.reference, lag_s=args.lag_s,
                     local_field=args.local_field, known_scale=args.known_scale,
-                    reference_heading_error_deg=args.reference_error_deg)
+                    reference_heading_error_deg=args.reference_error_deg,
+                    force_external=args.force_external)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -56,6 +56,7 @@ class _Candidates:
     written: "object"  # the model written (PoissonModel)
     symmetric: ardupilot.ParamSolution
     exact_gain_deg: float  # nan when no exact candidate is possible at all
+    offer: str | None = None  # what --force-external would give an internal compass
 
 
 def _written_model(cf: "CompassFit", current: dict[str, float], measured: bool):
@@ -95,6 +96,30 @@ def _exact(cf: "CompassFit", written, planned: dict[str, float], settings: "Sett
     return sol if sol.rotation_kept else None
 
 
+def _external_offer(cf: "CompassFit", grid: vehicle.Grid, written, current: dict[str, float],
+                    settings: "Settings", sym: vehicle.VehicleError,
+                    now: ardupilot.CompassCorrection) -> str | None:
+    """For an internal compass left to the symmetric fit: what forcing it external would give
+    (with the custom rotations as they are now)."""
+    index = cf.samples.index
+    if settings.force_external or ardupilot.orientation_param(index, current)[0] != \
+            "AHRS_ORIENTATION":
+        return None
+    sol = ardupilot.split_params(written, index, current, cf.field_ned_mG, write_rotation=True,
+                                 force_external=True)
+    if not sol.rotation_kept:
+        return None
+    forced = _error(cf, grid, {**current, **sol.params}, now)
+    if sym.predicted_deg - forced.predicted_deg <= settings.max_dropped_rotation_deg:
+        return None
+    ext = ardupilot.names(index)["external"]
+    return (f"compass {index} is internal (AHRS_ORIENTATION): its soft-iron rotation cannot be "
+            f"written; the best offsets and symmetric matrix leave {sym.predicted_deg:.2f}° on "
+            f"the vehicle; --force-external ({ext} = 2, a custom orientation, a reboot; a later "
+            f"AHRS_ORIENTATION change would no longer turn it) would give "
+            f"{forced.predicted_deg:.2f}°")
+
+
 def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Settings",
            measured: bool = True
            ) -> dict[int, tuple[dict[str, float], ardupilot.ParamSolution, VehicleOutcome]]:
@@ -110,7 +135,9 @@ def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Setti
         gain = float("nan") if exact is None else (
             _error(cf, grid, {**current, **sym.params}, now).written_deg
             - _error(cf, grid, {**current, **exact.params}, now).written_deg)
-        cands.append(_Candidates(cf, grid, written, sym, gain))
+        offer = _external_offer(cf, grid, written, current, settings,
+                                _error(cf, grid, {**current, **sym.params}, now), now)
+        cands.append(_Candidates(cf, grid, written, sym, gain, offer))
     planned = dict(current)
     out = {}
     for c in sorted(cands, key=lambda c: -np.nan_to_num(c.exact_gain_deg, nan=-np.inf)):
@@ -133,6 +160,8 @@ def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Setti
             solution = replace(solution, warnings=(*solution.warnings, (
                 f"compass {index}: both custom rotations went to compasses that gain more: "
                 f"its rotation would have gained {c.exact_gain_deg:.2f}° on the vehicle")))
+        if c.offer and decision == "change":
+            solution = replace(solution, warnings=(*solution.warnings, c.offer))
         if decision == "keep":
             solution = replace(solution, params={}, rotation_kept=False, needs_reboot=False,
                                warnings=())
