@@ -4,8 +4,11 @@
 
 Heading RMS on independent headings and tilts (within the roll/pitch the log saw), degrees:
 uncalibrated (the vehicle's parameters in the scenario), an onboard-style ellipsoid fit
-(offsets + symmetric matrix from the field magnitude only), and this Poisson fit with the
-attitude reference, as the vehicle applies the parameters written.
+(offsets + symmetric matrix from the field magnitude only), the companion's own compensated
+heading, and the vehicle after the push: the parameters written (a compass kept at its
+calibration keeps it), applied as ArduPilot does (orientation for an external compass only,
+offsets, scale, DIA/ODI), on its float field (its own heading) and from the int16 messages it
+publishes; beside each, its prediction.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sitl  # noqa: E402
-from companion import frames  # noqa: E402
+from companion import ardupilot, frames  # noqa: E402
 from companion.estimation.ellipsoid import fit_ellipsoid  # noqa: E402
 from companion.estimation.fit import fit_poisson  # noqa: E402
 from companion.estimation.observability import observability  # noqa: E402
@@ -29,7 +32,7 @@ from sitl import evaluate  # noqa: E402
 
 SCENARIOS = ("calm_turn", "moderate_turn", "two_axis_fixed_heading", "roll_only_fixed_heading",
              "white_sea", "existing_calibration", "spikes", "compass_yaw", "moderate_compass_yaw",
-             "flat_water_circling")
+             "flat_water_circling", "three_compass_rotated")
 ROLLING_STEPS_S = (5, 10, 15, 20, 30, 45, 60, 90, 120, 180, 240, 300, 450, 600)
 
 
@@ -40,9 +43,10 @@ def _rms(read, truth, roll, pitch) -> float:
 
 
 def scenario_rows(workdir: Path) -> tuple[list[str], dict[str, object]]:
-    rows = ["| scenario | compass | uncalibrated ° | ellipsoid fit ° | Poisson, auto reference ° | "
-            "predicted ° | reference | Poisson, attitude reference ° | yaw-free ° | status |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| scenario | compass | uncalibrated ° | ellipsoid fit ° | companion's own ° | "
+            "predicted ° | vehicle after push ° | vehicle predicted ° | from int16 ° | "
+            "vehicle gets | reference | vehicle, attitude reference ° | vehicle, yaw-free ° | "
+            "status |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     kept: dict[str, object] = {}
     for name in SCENARIOS:
         sc = sitl.load_scenario(name)
@@ -59,8 +63,14 @@ def scenario_rows(workdir: Path) -> tuple[list[str], dict[str, object]]:
             params = {**truth["params"], **r.solution.params}
             before = _rms(evaluate.vehicle_reader(truth, r.index, truth["params"]), truth, roll,
                           pitch)
-            after = _rms(evaluate.vehicle_reader(truth, r.index, params), truth, roll, pitch)
+            read = evaluate.vehicle_reader(truth, r.index, params)
+            after = _rms(read, truth, roll, pitch)
+            after16 = _rms(lambda b: ardupilot.truncate_int16(read(b)), truth, roll, pitch)
             model, mount = evaluate.truth_model(truth, r.index)
+            own = _rms(lambda b: r.fit.model.correct(model.distort(b)), truth, roll, pitch)
+            v = r.vehicle
+            shown = v.new if v.decision == "change" else v.current
+            gets = "keeps its calibration" if v.decision == "keep" else v.method
             h = np.linalg.norm(r.samples.field_ned_mG.mean(axis=0))
             try:
                 ell = fit_ellipsoid(r.samples.raw_mG, h)
@@ -73,8 +83,10 @@ def scenario_rows(workdir: Path) -> tuple[list[str], dict[str, object]]:
                 p = {**truth["params"], **other.solution.params}
                 others.append(f"{_rms(evaluate.vehicle_reader(truth, r.index, p), truth, roll, pitch):.3f}"
                               + (" (circular)" if alt[ref].reference.circular else ""))
-            rows.append(f"| {name} | {r.index} | {before:.2f} | {ell_rms} | {after:.3f} | "
-                        f"{o.predicted_heading_error_deg:.3f} | {cal.reference.yaw_source} | "
+            rows.append(f"| {name} | {r.index} | {before:.2f} | {ell_rms} | {own:.3f} | "
+                        f"{o.predicted_heading_error_deg:.3f} | {after:.3f} | "
+                        f"{v.predicted_heading_error_deg:.3f} | {after16:.3f} "
+                        f"({shown.published_deg:.3f}) | {gets} | {cal.reference.yaw_source} | "
                         f"{others[0]} | {others[1]} | {r.status} |")
     return rows, kept
 

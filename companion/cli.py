@@ -80,6 +80,12 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
                    help="an internal compass whose soft-iron rotation matters is made external "
                         "(COMPASS_EXTERNn = 2) so that a custom COMPASS_ORIENTn holds it exactly "
                         "(a reboot; a later AHRS_ORIENTATION change no longer turns it)")
+    g.add_argument("--set-primary", action="store_true",
+                   help="when one compass is clearly best on the vehicle, write COMPASS_PRIMARY "
+                        "(before ArduPilot 4.0) and COMPASS_USEn = 0 for a compass not ok")
+    g.add_argument("--write-declination", action="store_true",
+                   help="where the local declination is estimated, write it as COMPASS_DEC with "
+                        "COMPASS_AUTODEC = 0 (then fixed for the whole voyage)")
     g.add_argument("--reference", choices=("auto", "attitude", "gps-yaw", "gyrocompass", "none"),
                    default="auto",
                    help="heading reference: auto picks a trusted EKF yaw, else dual-antenna GPS "
@@ -113,7 +119,8 @@ def settings_from(args: argparse.Namespace) -> Settings:
                     decimal_year=args.date, reference=args.reference, lag_s=args.lag_s,
                     local_field=args.local_field, known_scale=args.known_scale,
                     reference_heading_error_deg=args.reference_error_deg,
-                    force_external=args.force_external)
+                    force_external=args.force_external, set_primary=args.set_primary,
+                    write_declination=args.write_declination)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,7 +24,7 @@ from companion.estimation.localfield import (ANOMALY_TERMS, FieldAnomaly, Measur
                                              estimable_anomalies, fit_joint, measured_field,
                                              vehicle_model)
 from companion.estimation.yawfree import fit_yaw_free, fit_yaw_free_joint
-from companion.vehicle_params import VehicleOutcome, choose
+from companion.vehicle_params import VehicleOutcome, VehicleWide, choose, vehicle_wide
 from companion.samples import (CompassSamples, ParamTimeline, YawTrack, align, thinned,
                                with_lag)
 from companion.sources import LogData, LogError, MagStream
@@ -54,6 +54,8 @@ class Settings:
     known_scale: bool = False  # the magnetometer's gain is trusted: the intensity is estimable
     reference_heading_error_deg: float = 0.1  # σ of the true-heading reference, per sample
     force_external: bool = False  # an internal compass may be made external for its rotation
+    set_primary: bool = False  # write COMPASS_PRIMARY / COMPASS_USEn when one compass is best
+    write_declination: bool = False  # write the local declination (COMPASS_DEC, AUTODEC = 0)
 
 
 REFERENCES = ("auto", "attitude", "gps-yaw", "gyrocompass", "none")
@@ -122,6 +124,7 @@ class Calibration:
     params_source: str  # "log" or "defaults"
     current_params: dict[str, float]
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    vehicle: VehicleWide | None = None  # which compass to trust; the declination
 
     @property
     def anomaly(self) -> FieldAnomaly:
@@ -357,7 +360,8 @@ def calibrate_samples(samples: list[CompassSamples], params: dict[str, float],
             warnings.append(bad_input)
     status = "ok" if all(r.status == "ok" for r in results) else "insufficient"
     return Calibration(status, ef, reference, tuple(results),
-                       "log" if has_compass_params else "defaults", params, tuple(warnings))
+                       "log" if has_compass_params else "defaults", params, tuple(warnings),
+                       vehicle_wide(results, params, settings, ef.declination_deg))
 
 
 def per_compass(fn: Callable[[T], U], items: list[T]) -> list[U]:

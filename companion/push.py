@@ -528,6 +528,10 @@ def load_push_params(path: Path, *, force: bool = False) -> dict[str, float]:
                     or not math.isfinite(value):
                 raise PushInputError(f"{path}: {name} = {value!r} is not a finite number")
             out[str(name).upper()] = float(value)
+    wide = data.get("vehicle") if isinstance(data.get("vehicle"), dict) else {}
+    if out and isinstance(wide.get("written_params"), dict):  # --set-primary, --write-declination
+        out.update({str(k).upper(): float(v) for k, v in wide["written_params"].items()
+                    if isinstance(v, (int, float)) and math.isfinite(v)})
     for why in left:
         log.warning("left alone: %s", why)
     if not out and left:

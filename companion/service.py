@@ -311,6 +311,8 @@ class Service:
 
         self.set_state(State.PUSHING)
         wanted, left = push_selection(cal.compasses, self.cfg.push_limit_deg)
+        if cal.vehicle is not None:
+            wanted.update(cal.vehicle.written)  # --set-primary, --write-declination
         for why in left:
             self.say(f"push leaves {why}")
         result = await push(self.link, wanted, backup_dir=self.cfg.backup_dir,

@@ -25,6 +25,7 @@ import numpy as np
 
 from companion import ardupilot, frames
 from companion.estimation import vehicle
+from companion.estimation.fit import OBSERVED_RATIO
 from companion.estimation.localfield import vehicle_model
 
 if TYPE_CHECKING:
@@ -57,25 +58,38 @@ class _Candidates:
     symmetric: ardupilot.ParamSolution
     exact_gain_deg: float  # nan when no exact candidate is possible at all
     offer: str | None = None  # what --force-external would give an internal compass
+    offset_deg: float = 0.0  # the declination anomaly ArduPilot does not know (chart_offset_deg)
 
 
-def _written_model(cf: "CompassFit", current: dict[str, float], measured: bool):
-    """The model to realise: the fit's, referred to the chart's declination, with what the data
-    barely see held as the vehicle has it (without a heading reference: the rotation about
-    the vertical)."""
-    m = cf.fit.model
-    if not measured:
-        held = ardupilot.CompassCorrection.from_params(cf.samples.index, current).implied_model()
-        m = vehicle.without_vertical_rotation(m, held)
-    return vehicle_model(m, cf.anomaly.declination_deg)
+def chart_offset_deg(cf: "CompassFit", settings: "Settings") -> float:
+    """The local declination's anomaly the vehicle does not know: ArduPilot turns the compass
+    true with its chart's declination, unless the local one is written (--write-declination)."""
+    if settings.write_declination and "declination" in cf.anomaly.estimated:
+        return 0.0
+    return cf.anomaly.declination_deg
+
+
+def _written_model(cf: "CompassFit", current: dict[str, float], measured: bool,
+                   settings: "Settings"):
+    """The model to realise: the fit's, referred to the declination ArduPilot will use, with
+    what the data barely see held as the vehicle has it: the terms the fit kept (already at the
+    current calibration), and without a heading reference the rotation about the vertical when
+    the fit does not fix it OBSERVED_RATIO times better than the prior does."""
+    m, prior = cf.fit.model, cf.fit.prior
+    if not measured and prior is not None:
+        sigma = vehicle.vertical_rotation_sigma_rad(cf.fit.covariance)
+        prior_sigma = vehicle.vertical_rotation_sigma_rad(np.diag(prior.sigma ** 2))
+        if not sigma < OBSERVED_RATIO * prior_sigma:
+            held = ardupilot.CompassCorrection.from_params(cf.samples.index, current)
+            m = vehicle.without_vertical_rotation(m, held.implied_model())
+    return vehicle_model(m, chart_offset_deg(cf, settings))
 
 
 def _error(cf: "CompassFit", grid: vehicle.Grid, params: dict[str, float],
-           now: ardupilot.CompassCorrection) -> vehicle.VehicleError:
+           now: ardupilot.CompassCorrection, offset_deg: float) -> vehicle.VehicleError:
     corr = ardupilot.CompassCorrection.from_params(cf.samples.index, params)
     return vehicle.predict(corr, cf.fit.model, now.orientation, cf.field_ned_mG, grid,
-                           cf.observability.predicted_heading_error_deg,
-                           cf.anomaly.declination_deg)
+                           cf.observability.predicted_heading_error_deg, offset_deg)
 
 
 def _symmetric(cf: "CompassFit", grid: vehicle.Grid, written, current: dict[str, float]
@@ -98,7 +112,7 @@ def _exact(cf: "CompassFit", written, planned: dict[str, float], settings: "Sett
 
 def _external_offer(cf: "CompassFit", grid: vehicle.Grid, written, current: dict[str, float],
                     settings: "Settings", sym: vehicle.VehicleError,
-                    now: ardupilot.CompassCorrection) -> str | None:
+                    now: ardupilot.CompassCorrection, offset_deg: float) -> str | None:
     """For an internal compass left to the symmetric fit: what forcing it external would give
     (with the custom rotations as they are now)."""
     index = cf.samples.index
@@ -109,7 +123,7 @@ def _external_offer(cf: "CompassFit", grid: vehicle.Grid, written, current: dict
                                  force_external=True)
     if not sol.rotation_kept:
         return None
-    forced = _error(cf, grid, {**current, **sol.params}, now)
+    forced = _error(cf, grid, {**current, **sol.params}, now, offset_deg)
     if sym.predicted_deg - forced.predicted_deg <= settings.max_dropped_rotation_deg:
         return None
     ext = ardupilot.names(index)["external"]
@@ -128,16 +142,17 @@ def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Setti
     cands = []
     for cf in fits:
         grid = vehicle.Grid.of(cf.samples.roll_rad, cf.samples.pitch_rad)
-        written = _written_model(cf, current, measured)
+        written = _written_model(cf, current, measured, settings)
+        off = chart_offset_deg(cf, settings)
         now = ardupilot.CompassCorrection.from_params(cf.samples.index, current)
         sym = _symmetric(cf, grid, written, current)
         exact = _exact(cf, written, current, settings)
         gain = float("nan") if exact is None else (
-            _error(cf, grid, {**current, **sym.params}, now).written_deg
-            - _error(cf, grid, {**current, **exact.params}, now).written_deg)
+            _error(cf, grid, {**current, **sym.params}, now, off).written_deg
+            - _error(cf, grid, {**current, **exact.params}, now, off).written_deg)
         offer = _external_offer(cf, grid, written, current, settings,
-                                _error(cf, grid, {**current, **sym.params}, now), now)
-        cands.append(_Candidates(cf, grid, written, sym, gain, offer))
+                                _error(cf, grid, {**current, **sym.params}, now, off), now, off)
+        cands.append(_Candidates(cf, grid, written, sym, gain, offer, off))
     planned = dict(current)
     out = {}
     for c in sorted(cands, key=lambda c: -np.nan_to_num(c.exact_gain_deg, nan=-np.inf)):
@@ -150,8 +165,8 @@ def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Setti
                 solution = exact
                 method = "custom rotation" + (", forced external" if any(
                     k.startswith("COMPASS_EXTERN") for k in exact.params) else "")
-        new = _error(c.cf, c.grid, {**planned, **solution.params}, now)
-        cur = _error(c.cf, c.grid, planned, now)
+        new = _error(c.cf, c.grid, {**planned, **solution.params}, now, c.offset_deg)
+        cur = _error(c.cf, c.grid, planned, now, c.offset_deg)
         decision, reason = vehicle.decide(cur, new)
         outcome = VehicleOutcome(method, decision, reason, new, cur, dict(solution.params),
                                  float(np.nan_to_num(c.exact_gain_deg)))
@@ -191,3 +206,62 @@ def push_selection(compasses: Iterable["CompassResult"], limit_deg: float
         else:
             wanted.update(r.solution.params)
     return wanted, left
+
+
+CLEARLY_BETTER = 2.0  # the best compass's vehicle figure at most half the next one's
+
+
+@dataclass(frozen=True)
+class VehicleWide:
+    """What concerns the vehicle as a whole: which compass to trust, and the declination."""
+
+    best_index: int | None  # the compass clearly best on the vehicle (None: none is)
+    trust: str  # in words: which compass to trust and why (or why none stands out)
+    proposed: dict[str, float]  # COMPASS_PRIMARY / COMPASS_USEn / COMPASS_DEC / AUTODEC
+    written: dict[str, float]  # the part asked for (--set-primary, --write-declination)
+    declination: str = ""  # what writing COMPASS_DEC means, when offered
+
+
+def vehicle_wide(results: list["CompassResult"], current: dict[str, float],
+                 settings: "Settings", chart_declination_deg: float) -> VehicleWide:
+    """Which compass to trust on the vehicle (COMPASS_PRIMARY where the firmware has it, else
+    the COMPASS_PRIO1_ID to give it; COMPASS_USEn = 0 for a compass not ok on the vehicle), and
+    the local declination as COMPASS_DEC with COMPASS_AUTODEC = 0 where it was estimated."""
+    ranked = sorted(results, key=lambda r: r.vehicle_error_deg)
+    best, proposed, words = None, {}, []
+    if len(ranked) >= 2 and ranked[0].status == "ok":
+        if ranked[1].vehicle_error_deg >= CLEARLY_BETTER * ranked[0].vehicle_error_deg:
+            best = ranked[0].index
+            words.append(f"compass {best} is clearly best on the vehicle "
+                         f"({ranked[0].vehicle_error_deg:.3f}° predicted, next compass "
+                         f"{ranked[1].index} {ranked[1].vehicle_error_deg:.3f}°)")
+            if "COMPASS_PRIMARY" in current:  # before ArduPilot 4.0
+                proposed["COMPASS_PRIMARY"] = float(best - 1)
+            elif (dev := current.get(ardupilot.names(best)["dev_id"])) is not None:
+                words.append(f"make it the first priority, COMPASS_PRIO1_ID = {dev:.0f} (its "
+                             "COMPASS_DEV_ID; not written: it renumbers the compasses)")
+        else:
+            words.append("no compass is clearly better than the others on the vehicle")
+        for r in ranked[1:]:
+            if r.status != "ok":
+                use = "COMPASS_USE" + ("" if r.index == 1 else str(r.index))
+                proposed[use] = 0.0
+                words.append(f"compass {r.index} is not ok on the vehicle ({r.status_reason}): "
+                             f"{use} = 0 keeps it out of the heading")
+    trust = "; ".join(words)
+    decl_note = ""
+    if any("declination" in r.anomaly.estimated for r in results):
+        local = [r.anomaly.declination_deg for r in results if "declination" in r.anomaly.estimated]
+        decl = chart_declination_deg + float(np.mean(local))
+        proposed["COMPASS_DEC"] = float(np.radians(decl))
+        proposed["COMPASS_AUTODEC"] = 0.0
+        decl_note = (f"local declination {decl:+.2f}° (chart {chart_declination_deg:+.2f}°)"
+                     + (" written" if settings.write_declination else
+                        " offered (--write-declination)")
+                     + " as COMPASS_DEC with COMPASS_AUTODEC = 0: ArduPilot then keeps it fixed "
+                     "for the whole voyage instead of following its chart as the ship moves; "
+                     "write it again in other waters, or set COMPASS_AUTODEC = 1")
+    written = {k: v for k, v in proposed.items()
+               if (settings.set_primary and k.startswith(("COMPASS_PRIMARY", "COMPASS_USE")))
+               or (settings.write_declination and k in ("COMPASS_DEC", "COMPASS_AUTODEC"))}
+    return VehicleWide(best, trust, proposed, written, decl_note)

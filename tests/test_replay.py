@@ -64,23 +64,22 @@ def after_rms(truth: dict, out: Path) -> dict[int, float]:
 # With the reference's errors as a real EKF has them (bias, an 8.5 s wander, wave coupling),
 # what these voyages deliver (seed 7): 0.19, 0.29, 0.27, 0.20, 0.16, 0.22°; the bars leave
 # about 1.5× for another realisation.
-@pytest.mark.parametrize("scenario,bar_deg", [
-    ("moderate_turn", 0.3), ("calm_turn", 0.45), ("two_axis_fixed_heading", 0.4),
-    ("spikes", 0.3), ("existing_calibration", 0.3), ("white_sea", 0.35),
+@pytest.mark.parametrize("scenario,bar_deg,extra", [
+    ("moderate_turn", 0.3, ()), ("calm_turn", 0.45, ()), ("two_axis_fixed_heading", 0.4, ()),
+    ("spikes", 0.3, ()), ("existing_calibration", 0.3, ("--force-external",)),
+    ("white_sea", 0.35, ()),
 ])
-def test_heading_error_after_calibration(runs, scenario, bar_deg):
-    truth, out, code = runs(scenario)
+def test_heading_error_after_calibration(runs, scenario, bar_deg, extra):
+    # existing_calibration's internal compass 3 needs COMPASS_EXTERN3 = 2 for its rotation:
+    # without it the vehicle stays 1.8° off, and the replay says so (tests/test_vehicle.py)
+    truth, out, code = runs(scenario, *extra)
     assert code == 0
     cal = json.loads((out / "calibration.json").read_text())
     assert cal["status"] == "ok" and not cal["reference"]["circular"]
     rms = after_rms(truth, out)
     assert set(rms) == {c["index"] for c in cal["compasses"]}
-    split = {c["index"]: c["ardupilot_split"] for c in cal["compasses"]}
-    for index, value in rms.items():
-        if split[index]["rotation_kept"] or split[index]["dropped_rotation_heading_deg"] < bar_deg:
-            assert value <= bar_deg, f"compass {index}: {value:.3f}° > {bar_deg}°"
-        else:  # ArduPilot cannot hold this compass's rotation: the reported cost must be honest
-            assert value <= split[index]["dropped_rotation_heading_deg"] + bar_deg
+    for index, value in rms.items():  # every compass's rotation is written (custom orientation)
+        assert value <= bar_deg, f"compass {index}: {value:.3f}° > {bar_deg}°"
         before = evaluate.rms(evaluate.heading_error_deg(
             evaluate.vehicle_reader(truth, index, truth["params"]),
             evaluate.local_field_ned_mG(truth)))

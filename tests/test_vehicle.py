@@ -261,3 +261,68 @@ def test_sitl_drivers_reset_extern_at_boot_unless_forced():
     np.testing.assert_allclose(sim.correction(3).orientation, ardupilot.rotation_matrix(4, {}),
                                atol=1e-12)
     assert frames.rotation_angle(sim.correction(1).orientation) == pytest.approx(0.0)
+
+
+def test_which_compass_is_proposed_and_written_only_on_request(logs):
+    truth, tlog = logs("three_compass_rotated")
+    log = read_log(tlog)
+    cal = calibrate(log, Settings())
+    assert cal.vehicle.proposed.get("COMPASS_USE3") == 0.0  # compass 3 is not ok on the vehicle
+    assert "COMPASS_USE3" not in report.all_params(cal)
+    assert "compass 3 is not ok on the vehicle" in report.summary(cal)
+    asked = calibrate(log, Settings(set_primary=True))
+    assert report.all_params(asked)["COMPASS_USE3"] == 0.0
+
+
+def test_write_declination_makes_the_vehicle_true(logs):
+    truth, tlog = logs("local_anomaly")
+    log = read_log(tlog)
+    local = evaluate.local_field_ned_mG(truth)
+    local_decl_deg = float(np.degrees(np.arctan2(local[1], local[0])))
+    chart_decl_deg = truth["earth_field"]["declination_deg"]
+    results = {}
+    for write in (False, True):
+        cal = calibrate(log, Settings(write_declination=write))
+        params = {**truth["params"], **report.all_params(cal)}
+        if write:
+            assert params["COMPASS_AUTODEC"] == 0.0
+            assert np.degrees(params["COMPASS_DEC"]) == pytest.approx(local_decl_deg, abs=0.05)
+            assert "for the whole voyage" in report.summary(cal)
+        else:
+            assert "COMPASS_DEC" not in report.all_params(cal)
+            assert "--write-declination" in report.summary(cal)
+        decl = np.degrees(params["COMPASS_DEC"]) if write else chart_decl_deg
+        r = cal.compasses[0]
+        o = r.observability
+        results[write] = evaluate.rms(evaluate.true_heading_error_deg(
+            evaluate.vehicle_reader(truth, r.index, params), truth, decl,
+            max_roll_deg=max(map(abs, o.roll_range_deg)),
+            max_pitch_deg=max(map(abs, o.pitch_range_deg))))
+        if write:  # the vehicle's magnetic figure is against the declination it then uses
+            assert results[write] <= 2 * r.vehicle_error_deg + 0.05
+    assert results[True] < 0.5 * results[False], results
+
+
+def test_a_rotation_about_the_vertical_the_fit_does_not_fix_is_kept_as_the_vehicle_has_it():
+    from types import SimpleNamespace
+
+    from companion.estimation.fit import Prior
+    from companion.estimation.localfield import FieldAnomaly
+    from companion.vehicle_params import _written_model
+
+    c, s = np.cos(np.radians(1.5)), np.sin(np.radians(1.5))
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    sym = np.array([[1.04, 0.01, 0.02], [0.01, 0.98, -0.01], [0.02, -0.01, 1.02]])
+    fitted = PoissonModel(sym @ rz - np.eye(3), np.array([30.0, -20.0, 50.0]))
+    assert np.degrees(vehicle.vertical_rotation_sigma_rad(np.eye(12) * 1e-4)) == \
+        pytest.approx(np.degrees(np.sqrt(0.5e-4)))
+    held = vehicle.without_vertical_rotation(fitted, PoissonModel.identity())
+    np.testing.assert_allclose(held.gain, sym, atol=1e-12)  # the symmetric part stays
+    prior = Prior.loose(PoissonModel.identity())
+    for sigma_A, kept in ((1e-4, False), (0.02, True)):  # fixed by the data, or not
+        cov = np.eye(12) * 2 * sigma_A ** 2
+        cf = SimpleNamespace(fit=SimpleNamespace(model=fitted, prior=prior, covariance=cov),
+                             samples=SimpleNamespace(index=1), anomaly=FieldAnomaly())
+        written = _written_model(cf, {}, False, Settings())
+        np.testing.assert_allclose(written.gain, sym if kept else fitted.gain, atol=1e-12)
+        assert np.allclose(_written_model(cf, {}, True, Settings()).gain, fitted.gain)

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion import ardupilot, frames
+from companion.estimation.fit import TERMS
 from companion.estimation.observability import GRID_HEADINGS_DEG
 from companion.model import PoissonModel
 
@@ -137,6 +138,15 @@ def fit_symmetric(model: PoissonModel, field_ned_mG: ArrayLike, grid: Grid,
     a, ofs = unpack(p)
     n = len(psi)
     return SymmetricFit(a, ofs, float(np.degrees(np.sqrt(np.mean(res[:n] ** 2)))))
+
+
+def vertical_rotation_sigma_rad(covariance: ArrayLike) -> float:
+    """1σ of the soft iron's rotation about the body's vertical, ``(d − b)/2`` (vessel paper
+    (3): the circular deviation A), from the fit's covariance (12×12 of TERMS)."""
+    c = np.asarray(covariance, float)
+    g = np.zeros(12)
+    g[TERMS.index("d")], g[TERMS.index("b")] = 0.5, -0.5
+    return float(np.sqrt(max(g @ c @ g, 0.0)))
 
 
 def without_vertical_rotation(model: PoissonModel, held: PoissonModel) -> PoissonModel:

@@ -209,13 +209,28 @@ def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
         "params_source": cal.params_source,
         "warnings": list(cal.warnings),
         "compasses": [_compass_json(r) for r in cal.compasses],
+        "vehicle": _vehicle_wide_json(cal),
     }
+
+
+def _vehicle_wide_json(cal: Calibration) -> dict[str, Any] | None:
+    w = cal.vehicle
+    if w is None:
+        return None
+    return {"best_compass": w.best_index, "trust": w.trust or None,
+            "declination": w.declination or None,
+            "proposed_params": {k: float(ardupilot.format_param_value(v))
+                                for k, v in sorted(w.proposed.items())},
+            "written_params": {k: float(ardupilot.format_param_value(v))
+                               for k, v in sorted(w.written.items())}}
 
 
 def all_params(cal: Calibration) -> dict[str, float]:
     out: dict[str, float] = {}
     for r in cal.compasses:
         out.update(r.solution.params)
+    if out and cal.vehicle is not None:
+        out.update(cal.vehicle.written)
     return out
 
 
@@ -552,6 +567,18 @@ def summary(cal: Calibration, paths: dict[str, Path] | None = None) -> str:
             lines.append(vehicle_line(r))
         if r.status_reason:
             lines.append(f"  not ok: {r.status_reason}")
+    if cal.vehicle is not None:
+        w = cal.vehicle
+        if w.trust:
+            lines.append("Which compass: " + w.trust + (
+                "" if not any(k.startswith(("COMPASS_PRIMARY", "COMPASS_USE")) for k in w.proposed)
+                else "; proposed " + ", ".join(
+                    f"{k} = {v:g}" for k, v in sorted(w.proposed.items())
+                    if k.startswith(("COMPASS_PRIMARY", "COMPASS_USE")))
+                + (" (written)" if any(k.startswith(("COMPASS_PRIMARY", "COMPASS_USE"))
+                                       for k in w.written) else " (--set-primary writes it)")))
+        if w.declination:
+            lines.append("Declination: " + w.declination)
     if paths:
         lines.append("Wrote " + ", ".join(str(p) for p in paths.values()))
     return "\n".join(lines)
