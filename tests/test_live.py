@@ -85,7 +85,9 @@ def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path):
     c = result.collector
     assert c.params["COMPASS_OFS_X"] == pytest.approx(final["COMPASS_OFS_X"], abs=1e-3)
     cal = c.solve()
-    again = all_params(cal)
+    assert all_params(cal) == {}  # do no harm: what was pushed is kept, nothing new proposed
+    assert all(r.vehicle.decision == "keep" for r in cal.compasses)
+    again = {k: v for r in cal.compasses for k, v in r.vehicle.proposed.items()}
     common = set(again) & set(result.pushed_params)
     assert {n for n in common if "_OFS" in n or "_DIA" in n}  # the essentials are compared
     for name in common:

@@ -41,7 +41,7 @@ from companion.estimation.observability import GRID_HEADINGS_DEG
 from companion.model import PoissonModel
 
 Array = NDArray[np.float64]
-GRID_TILTS = 48  # tilts drawn from those seen (plus level), for every grid heading
+GRID_TILTS = 32  # tilts drawn from those seen (plus level), for every grid heading
 GAUGE_WEIGHT = 0.1  # weight of |c| = |B| (heading alone cannot fix the overall gain)
 
 
@@ -94,49 +94,67 @@ class SymmetricFit:
 
 
 def fit_symmetric(model: PoissonModel, field_ned_mG: ArrayLike, grid: Grid,
-                  declination_anomaly_deg: float = 0.0, iterations: int = 30) -> SymmetricFit:
+                  declination_anomaly_deg: float = 0.0, iterations: int = 50) -> SymmetricFit:
     """Offsets and a symmetric matrix that make heading(A (r_b + OFS)) the ship's heading over
-    the grid (Levenberg-Marquardt on (V2), float, with a weak |c| = |B| gauge), started from
-    the polar split ``(I + F)⁻¹ = S R`` with R dropped."""
+    the grid (Levenberg-Marquardt on (V2), float, with a weak |c| = |B| gauge; analytic
+    Jacobian, as in :mod:`observability`: dψ/dc = [h_y, −h_x, 0] L / H²), started from the polar
+    split ``(I + F)⁻¹ = S R`` with R dropped."""
     b, r_b, psi = _target(model, field_ned_mG, grid)
     psi = psi + np.radians(declination_anomaly_deg)
     b_norm = np.linalg.norm(b, axis=1)
+    lvl = frames.euler_to_dcm(grid.roll_rad, grid.pitch_rad, np.zeros_like(grid.roll_rad))
     iu = np.triu_indices(3)
+    n = len(psi)
 
     def unpack(p: Array) -> tuple[Array, Array]:
         a = np.zeros((3, 3))
         a[iu] = p[:6]
         return a + np.triu(a, 1).T, p[6:]
 
-    def residual(p: Array) -> Array:
+    def residual(p: Array) -> tuple[Array, Array, Array]:
         a, ofs = unpack(p)
-        c = (r_b + ofs) @ a.T
-        dpsi = frames.wrap_pi(frames.heading(c, grid.roll_rad, grid.pitch_rad) - psi)
-        gauge = GAUGE_WEIGHT * (np.linalg.norm(c, axis=1) / b_norm - 1.0)
-        return np.concatenate([dpsi, gauge])
+        u = r_b + ofs
+        c = u @ a.T
+        h = np.einsum("nij,nj->ni", lvl, c)
+        dpsi = frames.wrap_pi(np.arctan2(-h[:, 1], h[:, 0]) - psi)
+        c_norm = np.linalg.norm(c, axis=1)
+        return np.concatenate([dpsi, GAUGE_WEIGHT * (c_norm / b_norm - 1.0)]), u, c
+
+    def jacobian(p: Array, u: Array, c: Array) -> Array:
+        a, _ = unpack(p)
+        h = np.einsum("nij,nj->ni", lvl, c)
+        h2 = h[:, 0] ** 2 + h[:, 1] ** 2
+        g = np.einsum("ni,nij->nj", np.stack([h[:, 1], -h[:, 0], np.zeros(n)], 1), lvl)
+        g /= h2[:, None]  # dψ/dc (N, 3), sign as heading = atan2(−h_y, h_x)
+        gn = GAUGE_WEIGHT * c / (np.linalg.norm(c, axis=1) * b_norm)[:, None]
+        jac = np.empty((2 * n, 9))
+        for k, (i, j) in enumerate(zip(*iu)):  # dc/dA_ij = e_i u_j + e_j u_i (i ≠ j)
+            for rows, d in ((slice(0, n), g), (slice(n, 2 * n), gn)):
+                jac[rows, k] = d[:, i] * u[:, j] + (d[:, j] * u[:, i] if i != j else 0.0)
+        jac[:n, 6:], jac[n:, 6:] = g @ a, gn @ a  # dc/dOFS = A
+        return jac
 
     s, _ = ardupilot.polar_split(model)
     p = np.concatenate([s[iu], -model.hard_iron_mG])
-    steps = np.concatenate([np.full(6, 1e-6), np.full(3, 1e-3)])
-    res, lam = residual(p), 1e-3
-    cost = float(res @ res)
+    scale = np.concatenate([np.ones(6), np.full(3, 100.0)])  # A ~ 1, OFS ~ 100 mG
+    res, u, c = residual(p)
+    cost, lam = float(res @ res), 1e-4
     for _ in range(iterations):
-        jac = np.stack([(residual(p + e) - res) / h
-                        for e, h in zip(np.diag(steps), steps)], axis=1)
+        jac = jacobian(p, u, c)
         jtj, jtr = jac.T @ jac, jac.T @ res
-        while True:
+        while lam <= 1e8:
             step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtr)
-            trial = residual(p + step)
+            trial, tu, tc = residual(p + step)
             if float(trial @ trial) < cost:
-                p, res, cost, lam = p + step, trial, float(trial @ trial), lam / 3.0
                 break
             lam *= 10.0
-            if lam > 1e8:
-                break
-        if lam > 1e8 or np.max(np.abs(step) / steps) < 1e-2:
+        else:
+            break
+        gained = cost - float(trial @ trial)
+        p, res, u, c, cost, lam = p + step, trial, tu, tc, float(trial @ trial), lam / 10.0
+        if gained <= 1e-9 * cost or np.max(np.abs(step) / scale) < 1e-9:
             break
     a, ofs = unpack(p)
-    n = len(psi)
     return SymmetricFit(a, ofs, float(np.degrees(np.sqrt(np.mean(res[:n] ** 2)))))
 
 

@@ -327,9 +327,12 @@ class MqttPublisher:
                 if self._pending.get(topic) is payload:  # not replaced meanwhile
                     del self._pending[topic]
                 self.counters.retained_published += 1
-            while not self._headings.empty():
+            for _ in range(self._headings.qsize()):  # those queued now: a steady stream of
+                # headings must not starve the retained status and calibration
                 await client.publish(f"{self.base_topic}/heading", self._headings.get_nowait())
                 self.counters.headings_published += 1
+            if self._pending or not self._headings.empty():
+                self._wake.set()
             if self._closing.is_set():
                 status_topic = f"{self.base_topic}/status"
                 await client.publish(status_topic, encode(OFFLINE), qos=1, retain=True)
