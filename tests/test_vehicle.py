@@ -22,6 +22,7 @@ from companion.push import PushRefused, load_push_params
 from companion.sources.read import read_log
 from companion.vehicle_params import push_selection
 from sitl import evaluate
+from sitl.scenario import AttitudeErrorConfig
 
 FIELD_NED_mG = np.array([160.0, 15.0, 480.0])  # 57°N-like: inclination ≈ 71°
 
@@ -86,11 +87,15 @@ def test_decide_keeps_what_is_not_better_beyond_the_fit():
 def logs(tmp_path_factory):
     cache: dict[str, tuple[dict, Path]] = {}
 
-    def get(scenario) -> tuple[dict, Path]:
-        key = scenario if isinstance(scenario, str) else scenario.description
+    def get(scenario, perfect: bool = True) -> tuple[dict, Path]:
+        """A simulated log; ``perfect``: with a reference without errors (the mechanics of the
+        vehicle side, not the honesty of the fit's own σ, which issue 14.2 makes count them)."""
+        key = (scenario if isinstance(scenario, str) else scenario.description) + str(perfect)
         if key not in cache:
             d = tmp_path_factory.mktemp("vehicle")
             sc = sitl.load_scenario(scenario) if isinstance(scenario, str) else scenario
+            if perfect:
+                sc = dataclasses.replace(sc, attitude_error=AttitudeErrorConfig.perfect())
             tlog = d / "log.tlog"
             cache[key] = (sitl.generate_tlog(sc, tlog, sc.duration_s, seed=21), tlog)
         return cache[key]
@@ -106,7 +111,8 @@ def vehicle_rms(truth, r, params, truncate=True, seed=12345) -> float:
     return evaluate.rms(evaluate.heading_error_deg(
         (lambda b: ardupilot.truncate_int16(read(b))) if truncate else read,
         evaluate.local_field_ned_mG(truth), max_roll_deg=max(map(abs, o.roll_range_deg)),
-        max_pitch_deg=max(map(abs, o.pitch_range_deg)), seed=seed))
+        max_pitch_deg=max(map(abs, o.pitch_range_deg)), seed=seed,
+        attitude_bias_deg=evaluate.attitude_bias_deg(truth)))
 
 
 def own_rms(truth, r) -> float:
@@ -115,7 +121,8 @@ def own_rms(truth, r) -> float:
     return evaluate.rms(evaluate.heading_error_deg(
         lambda b: r.fit.model.correct(model.distort(b)), evaluate.local_field_ned_mG(truth),
         max_roll_deg=max(map(abs, o.roll_range_deg)),
-        max_pitch_deg=max(map(abs, o.pitch_range_deg))))
+        max_pitch_deg=max(map(abs, o.pitch_range_deg)),
+        attitude_bias_deg=evaluate.attitude_bias_deg(truth)))
 
 
 def best_symmetric_rms(truth, r) -> float:
@@ -138,7 +145,16 @@ def best_symmetric_rms(truth, r) -> float:
 @pytest.mark.parametrize("scenario", ["existing_calibration", "three_compass_rotated"])
 @pytest.mark.parametrize("force_external", [False, True])
 def test_vehicle_heading_holds_its_prediction(logs, scenario, force_external):
-    truth, tlog = logs(scenario)
+    check_vehicle_prediction(*logs(scenario), force_external)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 14.2: the fit's σ does not yet count the "
+                   "reference's errors (bias, wander), which the vehicle inherits")
+def test_vehicle_heading_holds_its_prediction_under_an_ekf_like_reference(logs):
+    check_vehicle_prediction(*logs("three_compass_rotated", perfect=False), True)
+
+
+def check_vehicle_prediction(truth, tlog, force_external):
     cal = calibrate(read_log(tlog), Settings(force_external=force_external))
     assert len(cal.compasses) == 3
     for r in cal.compasses:
