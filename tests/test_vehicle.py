@@ -342,3 +342,11 @@ def test_a_rotation_about_the_vertical_the_fit_does_not_fix_is_kept_as_the_vehic
         written = _written_model(cf, {}, False, Settings())
         np.testing.assert_allclose(written.gain, sym if kept else fitted.gain, atol=1e-12)
         assert np.allclose(_written_model(cf, {}, True, Settings()).gain, fitted.gain)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 14.2: under an EKF-like reference the fit of an "
+                   "exact compass moves by the reference's bias, which its σ does not count")
+def test_an_exact_compass_is_kept_under_an_ekf_like_reference(logs):
+    truth, tlog = logs(exact_scenario(), perfect=False)
+    cal = calibrate(read_log(tlog), Settings(force_external=True))
+    assert cal.compasses[1].vehicle.decision == "keep"
