@@ -79,7 +79,10 @@ def scenario_rows(workdir: Path) -> tuple[list[str], dict[str, object]]:
                 ell_rms = "no fit"
             others = []
             for ref in ("attitude", "none"):
-                other = next(x for x in alt[ref].compasses if x.index == r.index)
+                other = next((x for x in alt[ref].compasses if x.index == r.index), None)
+                if other is None:  # left out under that reference (see its warnings)
+                    others.append("left out")
+                    continue
                 p = {**truth["params"], **other.solution.params}
                 others.append(f"{_rms(evaluate.vehicle_reader(truth, r.index, p), truth, roll, pitch):.3f}"
                               + (" (circular)" if alt[ref].reference.circular else ""))

@@ -17,8 +17,8 @@ the fit's uncertainty keeps its calibration (no parameter of it is proposed).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
 from collections.abc import Iterable
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,6 +27,7 @@ from companion import ardupilot, frames
 from companion.estimation import vehicle
 from companion.estimation.fit import OBSERVED_RATIO
 from companion.estimation.localfield import vehicle_model
+from companion.model import PoissonModel
 
 if TYPE_CHECKING:
     from companion.pipeline import CompassFit, CompassResult, Settings
@@ -54,7 +55,7 @@ class VehicleOutcome:
 class _Candidates:
     cf: "CompassFit"
     grid: vehicle.Grid
-    written: "object"  # the model written (PoissonModel)
+    written: PoissonModel  # the model written (_written_model)
     symmetric: ardupilot.ParamSolution
     exact_gain_deg: float  # nan when no exact candidate is possible at all
     offer: str | None = None  # what --force-external would give an internal compass
@@ -70,7 +71,7 @@ def chart_offset_deg(cf: "CompassFit", settings: "Settings") -> float:
 
 
 def _written_model(cf: "CompassFit", current: dict[str, float], measured: bool,
-                   settings: "Settings"):
+                   settings: "Settings") -> PoissonModel:
     """The model to realise: the fit's, referred to the declination ArduPilot will use, with
     what the data barely see held as the vehicle has it: the terms the fit kept (already at the
     current calibration), and without a heading reference the rotation about the vertical when
@@ -92,8 +93,9 @@ def _error(cf: "CompassFit", grid: vehicle.Grid, params: dict[str, float],
                            cf.observability.predicted_heading_error_deg, offset_deg)
 
 
-def _symmetric(cf: "CompassFit", grid: vehicle.Grid, written, current: dict[str, float]
-               ) -> ardupilot.ParamSolution:
+def _symmetric(cf: "CompassFit", grid: vehicle.Grid, written: PoissonModel,
+               current: dict[str, float]) -> ardupilot.ParamSolution:
+    """OFS and SCALE·DIA/ODI fitted to the vehicle's heading, the orientation left as it is."""
     index = cf.samples.index
     sym = vehicle.fit_symmetric(written, cf.field_ned_mG, grid)  # written: chart-referred
     params = ardupilot.correction_params(index, sym.matrix, sym.offsets_mG)
@@ -103,14 +105,14 @@ def _symmetric(cf: "CompassFit", grid: vehicle.Grid, written, current: dict[str,
         frames.rotation_angle(r))), False, 0.0, False, (warn,) if warn else ())
 
 
-def _exact(cf: "CompassFit", written, planned: dict[str, float], settings: "Settings"
+def _exact(cf: "CompassFit", written: PoissonModel, planned: dict[str, float], settings: "Settings"
            ) -> ardupilot.ParamSolution | None:
     sol = ardupilot.split_params(written, cf.samples.index, planned, cf.field_ned_mG,
                                  write_rotation=True, force_external=settings.force_external)
     return sol if sol.rotation_kept else None
 
 
-def _external_offer(cf: "CompassFit", grid: vehicle.Grid, written, current: dict[str, float],
+def _external_offer(cf: "CompassFit", grid: vehicle.Grid, written: PoissonModel, current: dict[str, float],
                     settings: "Settings", sym: vehicle.VehicleError,
                     now: ardupilot.CompassCorrection, offset_deg: float) -> str | None:
     """For an internal compass left to the symmetric fit: what forcing it external would give
@@ -147,17 +149,17 @@ def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Setti
         now = ardupilot.CompassCorrection.from_params(cf.samples.index, current)
         sym = _symmetric(cf, grid, written, current)
         exact = _exact(cf, written, current, settings)
+        sym_error = _error(cf, grid, {**current, **sym.params}, now, off)
         gain = float("nan") if exact is None else (
-            _error(cf, grid, {**current, **sym.params}, now, off).written_deg
+            sym_error.written_deg
             - _error(cf, grid, {**current, **exact.params}, now, off).written_deg)
-        offer = _external_offer(cf, grid, written, current, settings,
-                                _error(cf, grid, {**current, **sym.params}, now, off), now, off)
+        offer = _external_offer(cf, grid, written, current, settings, sym_error, now, off)
         cands.append(_Candidates(cf, grid, written, sym, gain, offer, off))
     planned = dict(current)
     out = {}
     for c in sorted(cands, key=lambda c: -np.nan_to_num(c.exact_gain_deg, nan=-np.inf)):
         index = c.cf.samples.index
-        now = ardupilot.CompassCorrection.from_params(index, planned)
+        now = ardupilot.CompassCorrection.from_params(index, current)  # the model's frame
         solution, method = c.symmetric, "symmetric fit"
         if c.exact_gain_deg > settings.max_dropped_rotation_deg:
             exact = _exact(c.cf, c.written, planned, settings)
