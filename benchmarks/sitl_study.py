@@ -20,7 +20,6 @@ parameters proposed. An exact compass must be left as it is.
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -83,8 +82,8 @@ def study(tlog: Path) -> list[str]:
         companion = rms(lambda b: r.fit.model.correct(truth.distort(b)))
         proposed = {**start, **r.solution.params}
         after = rms(vehicle(proposed))
-        decision = getattr(r, "decision", "")
-        vpred = getattr(r, "vehicle_predicted_heading_error_deg", math.nan)
+        decision = r.vehicle.decision if r.vehicle is not None else ""
+        vpred = r.vehicle_error_deg
         exact = r.index != 1 and not any(k.startswith(f"SIM_MAG{r.index}")
                                          for k in meta["injected"])
         rows.append(
