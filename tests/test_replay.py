@@ -78,8 +78,13 @@ def test_heading_error_after_calibration(runs, scenario, bar_deg, extra):
     assert cal["status"] == "ok" and not cal["reference"]["circular"]
     rms = after_rms(truth, out)
     assert set(rms) == {c["index"] for c in cal["compasses"]}
-    for index, value in rms.items():  # every compass's rotation is written (custom orientation)
-        assert value <= bar_deg, f"compass {index}: {value:.3f}° > {bar_deg}°"
+    split = {c["index"]: c["ardupilot_split"] for c in cal["compasses"]}
+    vehicle = {c["index"]: c["vehicle_predicted_heading_error_deg"] for c in cal["compasses"]}
+    for index, value in rms.items():
+        if split[index]["rotation_kept"]:
+            assert value <= bar_deg, f"compass {index}: {value:.3f}° > {bar_deg}°"
+        else:  # ArduPilot does not get this compass's rotation: its own figure must be honest
+            assert value <= vehicle[index] + bar_deg, (index, value, vehicle[index])
         before = evaluate.rms(evaluate.heading_error_deg(
             evaluate.vehicle_reader(truth, index, truth["params"]),
             evaluate.local_field_ned_mG(truth)))
