@@ -152,7 +152,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--state-dir", type=Path, help="keep samples and calibration here")
     run.add_argument("--backup-dir", type=Path, default=Path("backups"))
     run.add_argument("--duration", type=_positive, help="stop after this many seconds")
+    run.add_argument("--http", metavar="[HOST:]PORT",
+                     help="serve the live page there (just a port: on 127.0.0.1 only)")
+    run.add_argument("--http-token", help="token for a push from the page (or set "
+                     "COMPANION_HTTP_TOKEN; default: a new one, printed on start)")
+    run.add_argument("--config", type=Path, metavar="companion.toml",
+                     help="options from a TOML file; the command line overrides them")
     add_settings_arguments(run)
+    p.run_parser = run  # type: ignore[attr-defined] - for --config (companion.config)
+    rp = sub.add_parser("report", help="one self-contained HTML page of a replay's folder")
+    rp.add_argument("dir", type=Path, help="the folder companion replay wrote")
     from companion.push import add_push_parser
 
     add_push_parser(sub)
@@ -198,6 +207,8 @@ def gyro_track_on_boot_clock(track, data):
 
 def run_replay(cfg: ReplayConfig) -> int:
     from companion.outputs import report
+    from companion.outputs.views import series_of
+    from companion.outputs.web import write_report_page
     from companion.pipeline import calibrate
     from companion.sources.read import read_log
 
@@ -214,6 +225,7 @@ def run_replay(cfg: ReplayConfig) -> int:
         cal = calibrate(data, cfg.settings, gyrocompass=gyro)
         step("writing reports")
         paths = report.write_reports(cal, cfg.out_dir, str(cfg.log_path), plot=plot)
+        paths["html"] = write_report_page(cfg.out_dir, series_of(cal))
     if not cfg.quiet:
         print(report.summary(cal, paths))
     return EXIT_OK if cal.status == "ok" else EXIT_INSUFFICIENT
@@ -227,6 +239,10 @@ def run_config_from(args: argparse.Namespace):
     from companion.service import RunConfig
 
     parse_endpoint(args.connect)  # a bad URL is a usage error now, not a retry loop later
+    if args.http:
+        from companion.outputs.web import parse_bind
+
+        parse_bind(args.http)
     signing_key = signing_key_from(args.signing_key)  # --signing-key or COMPANION_SIGNING_KEY
     return RunConfig(
         endpoint=args.connect, settings=settings_from(args), source_system=args.source_system,
@@ -238,7 +254,8 @@ def run_config_from(args: argparse.Namespace):
         mqtt_username=args.mqtt_username,
         mqtt_password=args.mqtt_password or os.environ.get("COMPANION_MQTT_PASSWORD"),
         state_dir=args.state_dir, backup_dir=args.backup_dir, max_run_s=args.duration,
-        panel=sys.stdout.isatty(), signing_key=signing_key)
+        panel=sys.stdout.isatty(), signing_key=signing_key, http=args.http,
+        http_token=args.http_token or os.environ.get("COMPANION_HTTP_TOKEN"))
 
 
 def run_live(cfg) -> int:
@@ -274,7 +291,16 @@ def main(argv: list[str] | None = None) -> int:
         from sitl.cli import main as sitl_main
 
         return sitl_main(argv[1:])
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    if argv and argv[0] == "run":
+        from companion.config import ConfigError, expand
+
+        try:
+            argv = ["run", *expand(argv[1:], parser.run_parser)]  # type: ignore[attr-defined]
+        except ConfigError as exc:
+            print(f"companion: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -284,6 +310,11 @@ def main(argv: list[str] | None = None) -> int:
                                            args.gyrocompass))
         if args.command == "run":
             return run_live(run_config_from(args))
+        if args.command == "report":
+            from companion.outputs.web import write_report_page
+
+            print(f"Wrote {write_report_page(args.dir)}")
+            return EXIT_OK
         if args.command == "push":
             from companion.push import run_push
 

@@ -75,6 +75,8 @@ class RunConfig:
     panel: bool = False
     # MAVLink 2 signing key (SHA-256 of the passphrase): never shown, logged or written
     signing_key: bytes | None = field(default=None, repr=False)
+    http: str | None = None  # HOST:PORT of the live page (companion.outputs.web)
+    http_token: str | None = field(default=None, repr=False)  # for a push from the page
 
 
 @dataclass
@@ -159,6 +161,7 @@ class Service:
         self.collector: Collector | None = None
         self.nmea: Any = None
         self.mqtt: Any = None
+        self.web: Any = None
         self.push_status: str | None = None
         self.pushed: dict[str, float] = {}
         self._last_nvf: dict[int, float] = {}
@@ -182,6 +185,8 @@ class Service:
             self.say(f"{state.value}" + (f": {why}" if why else ""))
             if self.mqtt is not None:
                 self.mqtt.status({"state": state.value, "why": why, "time": time.time()})
+            if self.web is not None:
+                self.web.status(state.value, why)
         if state in self.cfg.stop_after:
             self._done.set()
 
@@ -220,6 +225,8 @@ class Service:
 
     def publish(self, h: Heading) -> None:
         self._headings[h.index] = h
+        if self.web is not None:
+            self.web.heading(h)
         now = time.monotonic()
         if now - self._last_nvf.get(h.index, 0.0) >= 1.0 / self.cfg.nvf_hz:
             self._last_nvf[h.index] = now
@@ -287,6 +294,8 @@ class Service:
             report.write_reports(cal, self.cfg.state_dir / "calibration", "live")
         if self.mqtt is not None:
             self.mqtt.calibration(report.calibration_json(cal, f"live {self.cfg.endpoint}"))
+        if self.web is not None:
+            self.web.calibration(cal)
         if before in (State.COLLECTING, State.READY, State.SOLVING):
             worst = max(r.observability.predicted_heading_error_deg for r in cal.compasses)
             if cal.status == "ok":
@@ -377,6 +386,15 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None) -> RunResult:
                 cfg.mqtt, sysid=svc.collector.source[0], username=cfg.mqtt_username,
                 password=cfg.mqtt_password))
             svc.mqtt.status({"state": svc.collector.state.value, "time": time.time()})
+        if cfg.http:
+            from companion.outputs.web import WebOutput, new_token
+
+            token = cfg.http_token or new_token()
+            svc.web = await stack.enter_async_context(WebOutput(
+                cfg.http, token=token, endpoint=cfg.endpoint, collector=svc.collector,
+                link=link, push=svc.do_push))
+            print(f"companion: web page on {svc.web.url}" + (
+                "" if cfg.http_token else f" (push token {token})"), flush=True)
         if cfg.panel and sys.stdout.isatty():
             from rich.live import Live
 

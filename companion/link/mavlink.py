@@ -237,6 +237,7 @@ class MavlinkLink:
         self._heard_on_connection = False
         self._last_seq: dict[tuple[int, int], int] = {}
         self._counts = collections.Counter[str]()
+        self._by_type = collections.Counter[str]()  # messages received per type (stream rates)
 
     def _new_parser(self) -> Any:
         return SigningParser(self._signing)
@@ -356,6 +357,12 @@ class MavlinkLink:
                          dropped=sum(s.dropped for s in self._subscriptions) + c["dropped"],
                          unsigned_rejected=c["unsigned_rejected"],
                          bad_signature=c["bad_signature"])
+
+    @property
+    def messages_by_type(self) -> dict[str, int]:
+        """Messages received per type since the link was entered (a copy): rates per stream
+        are its differences over time."""
+        return dict(self._by_type)
 
     def subscribe(self, *types: str, maxsize: int = 256) -> _SubscriptionScope:
         """``with link.subscribe("PARAM_VALUE") as inbox: msg = await inbox.get()`` — messages
@@ -570,6 +577,7 @@ class MavlinkLink:
         if src == (self.source_system, self.source_component):
             return  # our own packets echoed back by a router
         self._counts["messages_received"] += 1
+        self._by_type[mtype] += 1
         seq = msg.get_seq()
         last = self._last_seq.get(src)
         gap = (seq - last - 1) % 256 if last is not None else 0

@@ -171,6 +171,8 @@ def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
                       "ek3_src1_yaw": cal.reference.ek3_src1_yaw, "reason": cal.reference.reason},
         "local_field": local_field_json(cal),
         "params_source": cal.params_source,
+        # the vehicle's values of what ardupilot_params would write (None: it had none)
+        "current_params": {k: cal.current_params.get(k) for k in sorted(all_params(cal))},
         "warnings": list(cal.warnings),
         "compasses": [_compass_json(r) for r in cal.compasses],
     }
