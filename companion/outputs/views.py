@@ -249,21 +249,19 @@ def line_plot_svg(series: list[tuple[str, np.ndarray, np.ndarray, str, int]], *,
                f'transform="rotate(-90 12 {top + ph / 2:.0f})">{html.escape(y_label)}</text>')
     for k, ((label, _, _, style, c), x, y) in enumerate(zip(series, xs, ys)):
         colour = COLOURS[c % len(COLOURS)]
-        ok = np.isfinite(x) & np.isfinite(y)
-        sx, sy = px(x), py(np.clip(y, y0, y1))
-        if "line" in style:
+        ok = (np.isfinite(x) & np.isfinite(y)).tolist()
+        sx, sy = px(x).round(1).tolist(), py(np.clip(y, y0, y1)).round(1).tolist()
+        if style == "line":
             d, pen = [], "M"
-            for i in range(len(x)):
-                if ok[i]:
-                    d.append(f"{pen}{sx[i]:.1f} {sy[i]:.1f}")
-                    pen = "L"
-                else:
-                    pen = "M"
+            for good, a, b in zip(ok, sx, sy):
+                if good:
+                    d.append(f"{pen}{a} {b}")
+                pen = "L" if good else "M"
             out.append(f'<path d="{" ".join(d)}" fill="none" stroke="{colour}" '
                        f'stroke-width="1.3"/>')
-        if "points" in style:
-            out.extend(f'<circle cx="{sx[i]:.1f}" cy="{sy[i]:.1f}" r="2.2" fill="{colour}"/>'
-                       for i in np.flatnonzero(ok))
+        else:
+            out.extend(f'<circle cx="{a}" cy="{b}" r="2.2" fill="{colour}"/>'
+                       for good, a, b in zip(ok, sx, sy) if good)
         ly = top + 12 + 13 * k
         mark = (f'<circle cx="{left + pw - 145}" cy="{ly - 4}" r="2.5" fill="{colour}"/>'
                 if style == "points" else f'<line x1="{left + pw - 151}" y1="{ly - 4}" '

@@ -16,7 +16,8 @@ link's counters and the collector's samples itself. An aiohttp server on the eve
 ``POST /api/push``         ``{"token": ..., "confirm": true}``: push the calibration's parameters
                            (companion.push: backup, verify, roll back). 403 on a wrong token;
                            409 while the vehicle is armed, without a calibration that is ok, from
-                           a circular reference, or while another push or a solve runs
+                           a circular reference, or while another push runs (a solve running
+                           is waited for)
 =========================  =======================================================================
 
 Nothing is computed while no browser is connected; with one, a ``live`` document costs a
@@ -56,7 +57,9 @@ DEFAULT_HOST = "127.0.0.1"
 HISTORY = 50  # state changes kept for the page
 RATE_WINDOW_S = 2.0  # stream rates over at least this long
 CLIENT_QUEUE = 16  # events per browser; a slow one loses the oldest
-PUSHABLE_STATES = (State.READY, State.VERIFIED, State.ROLLED_BACK)  # not while solving
+# a push from the page waits for a solve in progress to end (at most SOLVE_WAIT_S)
+PUSHABLE_STATES = (State.READY, State.SOLVING, State.VERIFIED, State.ROLLED_BACK)
+SOLVE_WAIT_S = 30.0
 CSP_LIVE = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
             "img-src data:; connect-src 'self'")
 CSP_REPORT = "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; img-src data:"
@@ -331,6 +334,14 @@ class WebOutput:
         if body.get("confirm") is not True:
             return _answer(400, "refused", "not confirmed")
         allowed, why = self.push_allowed()
+        if allowed and self.collector.state == State.SOLVING:  # the solve ends first
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(SOLVE_WAIT_S):
+                    while self.collector.state == State.SOLVING:
+                        await asyncio.sleep(0.05)
+            allowed, why = self.push_allowed()
+            if allowed and self.collector.state == State.SOLVING:
+                allowed, why = False, "a solve is still running: try again"
         if not allowed:
             return _answer(409, "refused", why)
         self._pushing = True

@@ -1,0 +1,322 @@
+"""The web page in a real headless browser: Debian's chromium driven by selenium through the
+system's /usr/bin/chromedriver (nothing downloaded; the browser may reach 127.0.0.1 only).
+
+Live: ``companion sitl`` and ``companion run --config companion.toml --http ...`` as real
+processes over real sockets; the page must fill and change without a reload, and a push from it
+is refused while armed and with a wrong token, and verified when disarmed with the token.
+Report: ``report.html`` of a replay opened from the disk with no server, its figures those of
+calibration.json. Screenshots go to the test's tmp dir (and, when it exists,
+/work/h7-web-shots/)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import config
+from companion.cli import build_parser
+from companion.outputs import views, web
+
+CHROMEDRIVER, CHROMIUM = Path("/usr/bin/chromedriver"), Path("/usr/bin/chromium")
+SHOTS = Path("/work/h7-web-shots")
+TOKEN = "t0ken-for-the-test"
+WAIT_S = 40.0  # generous: a loaded 2-core machine
+ROOT = Path(__file__).resolve().parents[1]
+SPEEDUP, RATE_HZ = 10.0, 10.0  # simulated s per wall s; streams asked for (light on 2 cores)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# --- pure parts ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, bind", [("8080", ("127.0.0.1", 8080)),
+                                        ("0.0.0.0:80", ("0.0.0.0", 80)),
+                                        ("[::1]:9000", ("::1", 9000))])
+def test_bind_defaults_to_loopback(text, bind):
+    assert web.parse_bind(text) == bind
+
+
+@pytest.mark.parametrize("text", ["host:port", "70000", ""])
+def test_bad_bind_is_one_line(text):
+    with pytest.raises(ValueError, match="--http"):
+        web.parse_bind(text)
+
+
+def test_config_file_then_command_line_overrides(tmp_path):
+    path = tmp_path / "companion.toml"
+    path.write_text('[run]\nconnect = "tcp:127.0.0.1:5760"\nhttp = "8080"\npush = true\n'
+                    'solve-period-s = 2\nstate_dir = "/var/lib/companion"\n')
+    p = build_parser()
+    args = p.parse_args(["run", *config.expand(["--config", str(path), "--http", "9090"],
+                                               p.run_parser)])
+    assert args.connect == "tcp:127.0.0.1:5760" and args.push and args.solve_period_s == 2.0
+    assert args.http == "9090" and args.state_dir == Path("/var/lib/companion")
+
+
+@pytest.mark.parametrize("body, what", [("bogus = 1", "unknown option 'bogus'"),
+                                        ("push = 3", "push takes true or false"),
+                                        ("http = [1]", "http takes a string"),
+                                        ("http = ", "not TOML")])
+def test_bad_config_is_one_line_naming_the_key(tmp_path, capsys, body, what):
+    from companion.cli import main
+
+    path = tmp_path / "c.toml"
+    path.write_text(body + "\n")
+    assert main(["run", "--config", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert what in err and str(path) in err and "\n" not in err
+
+
+def test_coverage_counts_and_words():
+    heading = np.repeat(np.arange(0.0, 180.0, 10.0), 10)  # 000-180 only
+    roll = np.tile(np.linspace(-8.0, 8.0, 10), 18)
+    pitch = np.zeros_like(heading)  # never pitched
+    cov = views.coverage(heading, roll, pitch)
+    counts = np.array(cov["counts"])
+    assert counts.shape == (3, 3, 12) and counts.sum() == 180 and cov["samples"] == 180
+    assert cov["cells_with_samples"] == 6 * 3  # 6 sectors × 3 roll bands × pitch level only
+    assert "headings not yet sailed: 180–000°" in cov["missing"]
+    assert "no pitch bow down beyond 1°" in cov["missing"]
+    assert "no pitch bow up beyond 1°" in cov["missing"]
+    assert not any("heel" in m for m in cov["missing"])
+
+
+# --- the browser -----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def browser():
+    if not (CHROMEDRIVER.exists() and CHROMIUM.exists()):
+        pytest.skip("needs Debian's chromium and chromium-driver (apt-get install chromium "
+                    "chromium-driver; .ci/run does)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    os.environ["SE_OFFLINE"] = "true"  # Selenium Manager: never fetch a driver or a browser
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = str(CHROMIUM)
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                "--window-size=1300,2300", "--no-first-run", "--disable-sync",
+                "--disable-background-networking", "--disable-component-update",
+                "--disable-default-apps", "--disable-extensions",
+                # anything but this machine is unreachable
+                "--proxy-server=http://127.0.0.1:9", "--proxy-bypass-list=127.0.0.1",
+                "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1"):
+        opts.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
+    driver.set_page_load_timeout(WAIT_S)
+    yield driver
+    driver.quit()
+
+
+def shot(driver, tmp_path: Path, name: str) -> Path:
+    path = tmp_path / name
+    driver.save_screenshot(str(path))
+    if SHOTS.is_dir():
+        shutil.copy(path, SHOTS / name)
+    return path
+
+
+def wait(driver, predicate, what: str, timeout_s: float = WAIT_S):
+    from selenium.common.exceptions import TimeoutException
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    try:
+        return WebDriverWait(driver, timeout_s, poll_frequency=0.2).until(
+            lambda d: predicate(d))
+    except TimeoutException:
+        raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}") from None
+
+
+def text(driver, css: str) -> str:
+    """The text of the first element matching ``css`` (read in one go: the page rebuilds its
+    tables on every update, so a found element may be gone a moment later)."""
+    return driver.execute_script(
+        "const e = document.querySelector(arguments[0]); return e ? e.textContent : ''", css)
+
+
+def count(driver, css: str) -> int:
+    return driver.execute_script("return document.querySelectorAll(arguments[0]).length", css)
+
+
+def updates(driver) -> int:
+    return int(driver.execute_script("return document.getElementById('updated').dataset.updates"))
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """``companion sitl`` and ``companion run`` from a config file, as processes."""
+    tmp = tmp_path_factory.mktemp("live")
+    sim_port, http_port = free_port(), free_port()
+    env = {**os.environ, "MAVLINK20": "1"}
+    sim = subprocess.Popen([sys.executable, "-m", "companion", "sitl", "--scenario",
+                            "moderate_turn", "--listen", f"tcp:127.0.0.1:{sim_port}",
+                            "--speedup", str(SPEEDUP), "--seed", "3"], cwd=ROOT, env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cfg = tmp / "companion.toml"
+    cfg.write_text(f'[run]\nconnect = "tcp:127.0.0.1:{sim_port}"\nhttp = "{http_port}"\n'
+                   f'http-token = "the config file\'s, overridden"\nsolve-period-s = 1\n'
+                   f'rate-hz = {RATE_HZ}\n'
+                   f'backup-dir = "{tmp / "backups"}"\n')
+    run = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg),
+                            "--http-token", TOKEN], cwd=ROOT, env=env,
+                           stdout=open(tmp / "run.log", "w"), stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{http_port}/"
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while True:
+            try:
+                with urllib.request.urlopen(url + "api/state", timeout=2) as r:
+                    state = json.load(r)
+                break
+            except OSError:
+                if time.monotonic() > deadline or run.poll() is not None:
+                    raise AssertionError("the page never came up: "
+                                         + (tmp / "run.log").read_text()[-2000:])
+                time.sleep(0.2)
+        assert state["mode"] == "live"
+        yield {"url": url, "vehicle": f"tcp:127.0.0.1:{sim_port}", "tmp": tmp}
+    finally:
+        for p in (run, sim):
+            p.terminate()
+        for p in (run, sim):
+            p.wait(15)
+
+
+def command_vehicle(endpoint: str, arm: bool) -> None:
+    """Arm (forced, as a pilot would) or disarm the simulated vehicle over its own MAVLink."""
+    from companion.link.mavlink import MavlinkLink
+
+    async def go() -> None:
+        async with MavlinkLink(endpoint, source_system=250) as link:
+            await link.wait_vehicle(WAIT_S)
+            await link.command_long(400, 1.0 if arm else 0.0, 21196.0 if arm else 0.0,
+                                    timeout_s=5.0)
+
+    asyncio.run(go())
+
+
+def test_live_page_fills_and_changes_without_reload(browser, live, tmp_path):
+    browser.get(live["url"])
+    browser.execute_script("window.__sameDocument = 'yes'")
+    wait(browser, lambda d: text(d, "#compasses tr[data-key='1'] .hdg-mag").endswith("°"),
+         "a compensated heading of compass 1")
+    first = text(browser, "#compasses tr[data-key='1'] .hdg-mag")
+    seen = updates(browser)
+    wait(browser, lambda d: text(d, "#compasses tr[data-key='1'] .hdg-mag") != first
+         and updates(d) > seen + 2, "the heading to change")
+    assert browser.execute_script("return window.__sameDocument") == "yes"  # no reload
+    # link health: the streams asked for arrive at their rates (simulated time runs faster)
+    wait(browser, lambda d: text(d, "#link-rates tr[data-key='RAW_IMU'] td.num") != "",
+         "stream rates")
+    raw_hz = float(text(browser, "#link-rates tr[data-key='RAW_IMU'] td.num").split()[0])
+    assert RATE_HZ * SPEEDUP * 0.3 < raw_hz < RATE_HZ * SPEEDUP * 1.5, raw_hz
+    assert "EKF yaw" in text(browser, "#reference")
+    # a calibration arrives: card, coverage and residual figures; READY in the history
+    wait(browser, lambda d: count(d, "#card-1 svg") and "READY" in text(d, "#history"),
+         "the first calibration")
+    cells = text(browser, "#coverage-1 h3")
+    assert "of 108 cells have samples" in cells and int(cells.split()[2]) > 0
+    assert count(browser, "#residual-1 svg path")
+    assert count(browser, "#params-1 tr[data-key='COMPASS_OFS_X']")
+    assert float(text(browser, "#compasses tr[data-key='1'] .pred").rstrip("°")) < 1.0
+    # nothing came from anywhere but this server
+    names = browser.execute_script(
+        "return performance.getEntriesByType('resource').map(e => e.name)")
+    assert all(n.startswith(live["url"]) for n in names), names
+    shot(browser, tmp_path, "live-page.png")
+
+
+def test_push_refused_while_armed_and_with_a_wrong_token_verified_disarmed(browser, live,
+                                                                           tmp_path):
+    from selenium.webdriver.common.by import By
+
+    browser.get(live["url"])
+    button = lambda d: d.find_element(By.ID, "push-button")  # noqa: E731
+    wait(browser, lambda d: button(d).is_enabled(), "the push button (a calibration, disarmed)")
+    command_vehicle(live["vehicle"], arm=True)
+    wait(browser, lambda d: text(d, "#armed") == "ARMED" and not button(d).is_enabled(),
+         "the page to show the vehicle armed, read-only")
+    assert "armed" in text(browser, "#push-why")
+    # the server refuses too, token or not (the page's own call, without the disabled button)
+    browser.execute_script("window.companionPush(arguments[0])", TOKEN)
+    wait(browser, lambda d: text(d, "#push-result") == "refused: the vehicle is armed: read-only",
+         "the armed refusal")
+    browser.execute_script("document.getElementById('params').scrollIntoView()")
+    shot(browser, tmp_path, "push-refused-armed.png")
+    command_vehicle(live["vehicle"], arm=False)
+    wait(browser, lambda d: text(d, "#armed") == "disarmed" and button(d).is_enabled(),
+         "the page to show the vehicle disarmed")
+    for token, expected, timeout_s in (("not-the-token", "refused: wrong token", WAIT_S),
+                                       (TOKEN, "verified: parameters written and read back",
+                                        90.0)):
+        field = browser.find_element(By.ID, "push-token")
+        field.clear()
+        field.send_keys(token)
+        button(browser).click()
+        wait(browser, lambda d: _alert(d), "the confirmation")
+        assert "Write" in browser.switch_to.alert.text
+        browser.switch_to.alert.accept()
+        wait(browser, lambda d: text(d, "#push-result") == expected, expected, timeout_s)
+    wait(browser, lambda d: text(d, "#state") == "VERIFIED", "VERIFIED on the page")
+    browser.execute_script("document.getElementById('params').scrollIntoView()")
+    assert len(list((live["tmp"] / "backups").glob("backup-*.param"))) == 1
+    shot(browser, tmp_path, "push-verified.png")
+
+
+def _alert(driver) -> bool:
+    from selenium.common.exceptions import NoAlertPresentException
+
+    try:
+        driver.switch_to.alert.text
+        return True
+    except NoAlertPresentException:
+        return False
+
+
+def test_report_opens_offline_with_the_figures_of_calibration_json(browser, tmp_path):
+    tlog, out = tmp_path / "mt.tlog", tmp_path / "out"
+    env = {**os.environ, "MAVLINK20": "1"}
+    subprocess.run([sys.executable, "-m", "companion", "sitl", "--scenario", "moderate_turn",
+                    "--tlog", str(tlog), "--duration", "240"], cwd=ROOT, env=env, check=True,
+                   capture_output=True)
+    subprocess.run([sys.executable, "-m", "companion", "replay", str(tlog), "--out", str(out),
+                    "-q"], cwd=ROOT, env=env, check=True)
+    page = out / "report.html"
+    assert page.exists()
+    doc = json.loads((out / "calibration.json").read_text())
+    assert subprocess.run([sys.executable, "-m", "companion", "report", str(out)], cwd=ROOT,
+                          env=env, capture_output=True, text=True).stdout.startswith("Wrote")
+    browser.get(page.as_uri())  # from the disk: no server
+    wait(browser, lambda d: count(d, "#card-1 svg"), "the card")
+    for c in doc["compasses"]:
+        row = f"#compasses tr[data-key='{c['index']}']"
+        o, f = c["observability"], c["fit"]
+        assert text(browser, f"{row} .pred") == f"{o['predicted_heading_error_deg']:.3f}°"
+        assert text(browser, f"{row} .rms-before") == f"{f['heading_rms_before_deg']:.3f}°"
+        assert text(browser, f"{row} .rms-after") == f"{f['heading_rms_after_deg']:.3f}°"
+        assert text(browser, f"{row} .terr") == f"{c['true_heading_error_deg']:.3f}°"
+        assert text(browser, f"{row} .samples") == str(f["samples_used"])
+        for name, value in c["ardupilot_params"].items():
+            cell = f"#params-{c['index']} tr[data-key='{name}'] .wanted"
+            assert text(browser, cell) == f"{value:.6f}", name
+        coefficients = text(browser, f"#card-{c['index']} .coefficients")
+        assert f"B {c['deviation_coefficients_deg']['B']:.2f}°" in coefficients
+    assert doc["status"] in text(browser, "#state")
+    assert browser.execute_script(
+        "return performance.getEntriesByType('resource').length") == 0  # nothing fetched
+    shot(browser, tmp_path, "report-page.png")
