@@ -278,6 +278,11 @@ def test_push_refused_while_armed_and_with_a_wrong_token_verified_disarmed(brows
     shot(browser, tmp_path, "push-verified.png")
 
 
+def deg3(value: float | None) -> str:
+    """As the page writes a figure of calibration.json (null: not known)."""
+    return "—" if value is None else f"{value:.3f}°"
+
+
 def _alert(driver) -> bool:
     from selenium.common.exceptions import NoAlertPresentException
 
@@ -289,27 +294,26 @@ def _alert(driver) -> bool:
 
 
 def test_report_opens_offline_with_the_figures_of_calibration_json(browser, tmp_path):
+    from companion import cli
+    from sitl.server import generate_tlog
+
     tlog, out = tmp_path / "mt.tlog", tmp_path / "out"
-    env = {**os.environ, "MAVLINK20": "1"}
-    subprocess.run([sys.executable, "-m", "companion", "sitl", "--scenario", "moderate_turn",
-                    "--tlog", str(tlog), "--duration", "240"], cwd=ROOT, env=env, check=True,
-                   capture_output=True)
-    subprocess.run([sys.executable, "-m", "companion", "replay", str(tlog), "--out", str(out),
-                    "-q"], cwd=ROOT, env=env, check=True)
+    generate_tlog("moderate_turn", tlog, 240.0, seed=1)
+    assert cli.main(["replay", str(tlog), "--out", str(out), "-q"]) == 0
     page = out / "report.html"
     assert page.exists()
     doc = json.loads((out / "calibration.json").read_text())
-    assert subprocess.run([sys.executable, "-m", "companion", "report", str(out)], cwd=ROOT,
-                          env=env, capture_output=True, text=True).stdout.startswith("Wrote")
+    page.unlink()
+    assert cli.main(["report", str(out)]) == 0  # the same page, from the folder alone
     browser.get(page.as_uri())  # from the disk: no server
     wait(browser, lambda d: count(d, "#card-1 svg"), "the card")
     for c in doc["compasses"]:
         row = f"#compasses tr[data-key='{c['index']}']"
         o, f = c["observability"], c["fit"]
-        assert text(browser, f"{row} .pred") == f"{o['predicted_heading_error_deg']:.3f}°"
-        assert text(browser, f"{row} .rms-before") == f"{f['heading_rms_before_deg']:.3f}°"
-        assert text(browser, f"{row} .rms-after") == f"{f['heading_rms_after_deg']:.3f}°"
-        assert text(browser, f"{row} .terr") == f"{c['true_heading_error_deg']:.3f}°"
+        assert text(browser, f"{row} .pred") == deg3(o["predicted_heading_error_deg"])
+        assert text(browser, f"{row} .rms-before") == deg3(f["heading_rms_before_deg"])
+        assert text(browser, f"{row} .rms-after") == deg3(f["heading_rms_after_deg"])
+        assert text(browser, f"{row} .terr") == deg3(c["true_heading_error_deg"])
         assert text(browser, f"{row} .samples") == str(f["samples_used"])
         for name, value in c["ardupilot_params"].items():
             cell = f"#params-{c['index']} tr[data-key='{name}'] .wanted"
