@@ -12,6 +12,7 @@ compensated heading is published (NAMED_VALUE_FLOAT), per magnetometer message.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import subprocess
 import sys
@@ -38,6 +39,21 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+async def listening(port: int, timeout_s: float = 60.0) -> None:
+    """Until the simulator's process accepts on ``port`` (slow to start on a loaded machine)."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while True:
+        try:
+            _, writer = await asyncio.open_connection("127.0.0.1", port)
+            writer.close()
+            return
+        except OSError:
+            if loop.time() > deadline:
+                raise
+            await asyncio.sleep(0.2)
+
+
 class TimedService(service.Service):
     latencies_s: list[float]
 
@@ -54,36 +70,51 @@ class TimedService(service.Service):
                 self.latencies_s.append(time.perf_counter() - t0)
 
 
-async def measure(rate_hz: float, seconds: float) -> dict[str, float]:
+async def measure(rate_hz: float, seconds: float, page=None) -> dict[str, float]:
+    """``page``: None, or a function called with the live page's URL once it is served (a
+    browser to open it: benchmarks/web.py); the page is served only then."""
     port = free_port()
     sim = subprocess.Popen([sys.executable, "-m", "sitl", "--scenario", "moderate_turn",
                             "--listen", f"tcp:127.0.0.1:{port}", "--speedup", "1"],
                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        await asyncio.sleep(1.5)
+        await listening(port)
         cfg = service.RunConfig(endpoint=f"tcp:127.0.0.1:{port}", rate_hz=rate_hz,
                                 solve_period_s=5.0, nvf_hz=1e9)
         async with service.MavlinkLink(cfg.endpoint) as link:
             svc = TimedService(cfg, link)
             await svc.start()
-            task = asyncio.create_task(svc.consume())
-            solver = asyncio.create_task(svc.solve_loop())
-            await asyncio.sleep(1.0)
-            cpu0, n0, wall0 = time.process_time(), svc.count, time.perf_counter()
-            svc.latencies_s.clear()
-            await asyncio.sleep(seconds)
-            cpu, n, wall = time.process_time() - cpu0, svc.count - n0, time.perf_counter() - wall0
-            lat = np.array(svc.latencies_s)
-            task.cancel()
-            solver.cancel()
-            await asyncio.gather(task, solver, return_exceptions=True)
-        return {"rate_hz": rate_hz, "messages_per_s": n / wall, "cpu_us_per_message": 1e6 * cpu / n,
-                "cpu_percent": 100 * cpu / wall, "latency_median_us": 1e6 * float(np.median(lat)),
-                "latency_p99_us": 1e6 * float(np.percentile(lat, 99)),
-                "state": svc.collector.state.value if svc.collector else State.COLLECTING.value}
+            async with contextlib.AsyncExitStack() as stack:
+                if page is not None:
+                    from companion.outputs.web import WebOutput
+
+                    svc.web = await stack.enter_async_context(WebOutput(
+                        "127.0.0.1:0", token="bench", endpoint=cfg.endpoint,
+                        collector=svc.collector, link=link, push=svc.do_push))
+                    await asyncio.to_thread(page, svc.web.url)
+                return await _timed(svc, rate_hz, seconds)
     finally:
         sim.terminate()
         sim.wait(10)
+
+
+async def _timed(svc: TimedService, rate_hz: float, seconds: float) -> dict[str, float]:
+    """CPU and latency over ``seconds`` of the service consuming and solving."""
+    task = asyncio.create_task(svc.consume())
+    solver = asyncio.create_task(svc.solve_loop())
+    await asyncio.sleep(1.0)
+    cpu0, n0, wall0 = time.process_time(), svc.count, time.perf_counter()
+    svc.latencies_s.clear()
+    await asyncio.sleep(seconds)
+    cpu, n, wall = time.process_time() - cpu0, svc.count - n0, time.perf_counter() - wall0
+    lat = np.array(svc.latencies_s)
+    task.cancel()
+    solver.cancel()
+    await asyncio.gather(task, solver, return_exceptions=True)
+    return {"rate_hz": rate_hz, "messages_per_s": n / wall, "cpu_us_per_message": 1e6 * cpu / n,
+            "cpu_percent": 100 * cpu / wall, "latency_median_us": 1e6 * float(np.median(lat)),
+            "latency_p99_us": 1e6 * float(np.percentile(lat, 99)),
+            "state": svc.collector.state.value if svc.collector else State.COLLECTING.value}
 
 
 async def push_at_sea(scenario: str, backups: Path, speedup: float = 40.0) -> dict[str, object]:

@@ -68,6 +68,14 @@ def test_config_file_then_command_line_overrides(tmp_path):
     assert args.http == "9090" and args.state_dir == Path("/var/lib/companion")
 
 
+def test_the_example_config_file_is_valid():
+    p = build_parser()
+    args = p.parse_args(["run", *config.expand(["--config", str(ROOT / "contrib" /
+                                                                  "companion.toml")],
+                                               p.run_parser)])
+    assert args.connect and args.http == "0.0.0.0:8080" and args.state_dir
+
+
 @pytest.mark.parametrize("body, what", [("bogus = 1", "unknown option 'bogus'"),
                                         ("push = 3", "push takes true or false"),
                                         ("http = [1]", "http takes a string"),
