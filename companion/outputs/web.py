@@ -32,6 +32,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
+import functools
 import json
 import logging
 import math
@@ -80,9 +81,14 @@ def parse_bind(text: str) -> tuple[str, int]:
     return host, number
 
 
+@functools.cache
+def _template() -> str:
+    return resources.files("companion.outputs").joinpath("page.html").read_text("utf-8")
+
+
 def page_html(data: dict[str, Any], csp: str) -> str:
     """The page with ``data`` inline (JSON; ``</`` escaped so it cannot end the script)."""
-    template = resources.files("companion.outputs").joinpath("page.html").read_text("utf-8")
+    template = _template()
     payload = encode(data).decode().replace("</", "<\\/")
     head = f'<meta http-equiv="Content-Security-Policy" content="{csp}">\n<title>'
     return template.replace("<title>", head, 1).replace("/*COMPANION_DATA*/", payload, 1)
@@ -367,7 +373,12 @@ class WebOutput:
         self._runner = web.AppRunner(app, access_log=None, shutdown_timeout=1.0)
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port)
-        await site.start()
+        try:
+            await site.start()
+        except OSError as exc:
+            await self._runner.cleanup()
+            raise ValueError(f"--http {self.host}:{self.port}: cannot serve the page there "
+                             f"({exc.strerror or exc})") from None
         host, port = self._runner.addresses[0][:2]
         self.port = port
         self.url = f"http://{f'[{host}]' if ':' in host else host}:{port}/"
