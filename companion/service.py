@@ -262,6 +262,8 @@ class Service:
         assert c is not None
         while True:
             await asyncio.sleep(self.cfg.solve_period_s)
+            if c.state == State.PUSHING:  # a push from the page: the vehicle's parameters are
+                continue  # changing under what is buffered (set_params drops it afterwards)
             c.flush()
             if not c.ready_to_solve():
                 continue

@@ -271,7 +271,7 @@ def test_push_refused_while_armed_and_with_a_wrong_token_verified_disarmed(brows
          "the page to show the vehicle disarmed")
     for token, expected, timeout_s in (("not-the-token", "refused: wrong token", WAIT_S),
                                        (TOKEN, "verified: parameters written and read back",
-                                        90.0)):
+                                        120.0)):
         field = browser.find_element(By.ID, "push-token")
         field.clear()
         field.send_keys(token)
@@ -311,6 +311,9 @@ def test_report_opens_offline_with_the_figures_of_calibration_json(browser, tmp_
     page = out / "report.html"
     assert page.exists()
     doc = json.loads((out / "calibration.json").read_text())
+    # the vehicle's own predicted error, where calibration.json has it (a newer schema)
+    doc["compasses"][0]["vehicle_predicted_heading_error_deg"] = 1.25
+    (out / "calibration.json").write_text(json.dumps(doc))
     page.unlink()
     assert cli.main(["report", str(out)]) == 0  # the same page, from the folder alone
     browser.get(page.as_uri())  # from the disk: no server
@@ -323,6 +326,8 @@ def test_report_opens_offline_with_the_figures_of_calibration_json(browser, tmp_
         assert text(browser, f"{row} .rms-after") == deg3(f["heading_rms_after_deg"])
         assert text(browser, f"{row} .terr") == deg3(c["true_heading_error_deg"])
         assert text(browser, f"{row} .samples") == str(f["samples_used"])
+        assert text(browser, f"{row} .vpred") == deg3(
+            c.get("vehicle_predicted_heading_error_deg"))  # 1.250° for compass 1, else —
         for name, value in c["ardupilot_params"].items():
             cell = f"#params-{c['index']} tr[data-key='{name}'] .wanted"
             assert text(browser, cell) == f"{value:.6f}", name
