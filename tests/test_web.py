@@ -202,7 +202,11 @@ def live(tmp_path_factory):
         for p in (run, sim):
             p.terminate()
         for p in (run, sim):
-            p.wait(15)
+            try:
+                p.wait(60)  # a push in progress finishes or rolls back first
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 def command_vehicle(endpoint: str, arm: bool) -> None:

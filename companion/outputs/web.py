@@ -63,7 +63,8 @@ PUSHABLE_STATES = (State.READY, State.SOLVING, State.VERIFIED, State.ROLLED_BACK
 SOLVE_WAIT_S = 30.0
 CSP_LIVE = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
             "img-src data:; connect-src 'self'")
-CSP_REPORT = "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; img-src data:"
+CSP_REPORT = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
+              "img-src data:")
 
 
 def parse_bind(text: str) -> tuple[str, int]:
@@ -217,7 +218,8 @@ class WebOutput:
             elif r is None:
                 status, reason = "collecting", f"solving from {c.min_samples} samples"
             elif r.status == "ok":
-                status, reason = "ok", (f"predicted {r.observability.predicted_heading_error_deg:.3f}° "
+                predicted = r.observability.predicted_heading_error_deg
+                status, reason = "ok", (f"predicted {predicted:.3f}° "
                                         f"≤ {c.settings.max_predicted_error_deg:g}°")
             else:
                 status, reason = r.status, "; ".join(r.observability.missing_motion)
