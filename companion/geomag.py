@@ -1,4 +1,11 @@
-"""Earth field from the World Magnetic Model (WMM2025 through pygeomag), NED, milligauss.
+"""Earth field from the World Magnetic Model of the log's date (through pygeomag), NED, mG.
+
+Each WMM is valid for five years from its epoch; the chart is chosen by the date (``CHARTS``):
+WMM2010 for 2010-2015, WMM2015v2 for 2015-2020 (NOAA's out-of-cycle revision, which replaces
+WMM2015), WMM2020, WMM2025; ``wmmhr`` is WMMHR2025 (2025-2030 only). A date outside every chart
+is a :class:`GeomagError` naming the span and ``--date``. The uncertainty is the chart's own
+error model (pygeomag's); WMM2010, which pygeomag gives none for, takes WMM2015's (its
+successor's, of the same size: NOAA/BGS technical reports).
 
 pygeomag takes altitude in km and a decimal year; it is pure Python (about 1 ms a call), so
 values are cached per position cell (``CELL_DEG``) and ``YEAR_STEP``: the model is smooth on that scale
@@ -19,6 +26,13 @@ from pygeomag import GeoMag
 CELL_DEG = 0.02
 YEAR_STEP = 1e-3  # cache step of the date: about 9 hours
 MODELS = ("wmm", "wmmhr")
+# family -> (first year of validity, coefficient file, chart name), by epoch; each is valid 5 years
+CHARTS: dict[str, tuple[tuple[float, str, str], ...]] = {
+    "wmm": ((2010.0, "wmm/WMM_2010.COF", "WMM2010"), (2015.0, "wmm/WMM_2015v2.COF", "WMM2015v2"),
+            (2020.0, "wmm/WMM_2020.COF", "WMM2020"), (2025.0, "wmm/WMM_2025.COF", "WMM2025")),
+    "wmmhr": ((2025.0, "wmm/WMMHR_2025.COF", "WMMHR2025"),),
+}
+LIFE_SPAN_YEARS = 5.0
 _CALL = threading.Lock()  # a GeoMag keeps its working arrays on itself: one call at a time
 
 
@@ -30,7 +44,7 @@ class GeomagError(ValueError):
 class EarthField:
     """Model field at one place and date (heading-errors paper (1)-(2) quantities)."""
 
-    model: str
+    model: str  # the family asked for: "wmm" or "wmmhr"
     lat_deg: float
     lon_deg: float
     alt_m: float
@@ -41,6 +55,7 @@ class EarthField:
     declination_sigma_deg: float
     inclination_sigma_deg: float
     intensity_sigma_nT: float
+    chart: str = "WMM2025"  # the chart of the date: "WMM2010" ... "WMM2025", "WMMHR2025"
 
     @property
     def ned_mG(self) -> NDArray[np.float64]:
@@ -63,26 +78,47 @@ class EarthField:
         return float(np.degrees(np.arctan2(self.down_nT, self.horizontal_nT)))
 
 
-@functools.lru_cache(maxsize=2)
-def _geomag(model: str) -> GeoMag:
-    if model not in MODELS:
+def chart_for(model: str, decimal_year: float) -> tuple[str, str]:
+    """(coefficient file, chart name) of the chart of ``model`` valid at ``decimal_year``;
+    GeomagError naming the span covered and --date otherwise."""
+    if model not in CHARTS:
         raise GeomagError(f"unknown field model {model!r} (choose from {', '.join(MODELS)})")
-    if model == "wmmhr":
-        return GeoMag(coefficients_file="wmm/WMMHR_2025.COF", high_resolution=True)
-    return GeoMag(coefficients_file="wmm/WMM_2025.COF")
+    for start, path, name in reversed(CHARTS[model]):
+        if start <= decimal_year <= start + LIFE_SPAN_YEARS:
+            return path, name
+    first, last = CHARTS[model][0][0], CHARTS[model][-1][0] + LIFE_SPAN_YEARS
+    other = " (or --field-model wmm)" if model != "wmm" else ""
+    raise GeomagError(f"{model}: no chart for the date {decimal_year:.2f}: the World Magnetic "
+                      f"Model covers {first:.0f}-{last:.0f}; give the date with --date "
+                      f"YYYY-MM-DD if the log's clock is wrong{other}")
+
+
+@functools.lru_cache(maxsize=8)
+def _geomag(path: str) -> GeoMag:
+    return GeoMag(coefficients_file=path, high_resolution="WMMHR" in path)
+
+
+def _uncertainty(result: object, year: float) -> tuple[float, float, float]:
+    """(σD deg, σI deg, σF nT) of the chart's error model; WMM2015's for WMM2010."""
+    if year < CHARTS["wmm"][1][0]:
+        h = float(getattr(result, "h"))
+        return float(np.hypot(0.23, 5430.0 / h)), 0.22, 152.0  # WMM2015 error model
+    u = result.calculate_uncertainty()  # type: ignore[attr-defined]
+    return u.d, u.i, u.f
 
 
 @functools.lru_cache(maxsize=65536)
 def _cell(model: str, lat_cell: int, lon_cell: int, alt_hm: int, year_key: int) -> EarthField:
     lat, lon = lat_cell * CELL_DEG, lon_cell * CELL_DEG
     year = year_key * YEAR_STEP
+    path, chart = chart_for(model, year)
     try:
         with _CALL:
-            r = _geomag(model).calculate(glat=lat, glon=lon, alt=alt_hm / 10.0, time=year)
-            u = r.calculate_uncertainty()
+            r = _geomag(path).calculate(glat=lat, glon=lon, alt=alt_hm / 10.0, time=year)
+            sigma = _uncertainty(r, year)
     except (ValueError, ArithmeticError) as exc:  # pygeomag raises ValueError outside its span
-        raise GeomagError(f"{model} has no field at {lat:.3f}, {lon:.3f}, {year:.2f}: {exc}") from exc
-    return EarthField(model, lat, lon, alt_hm * 100.0, year, r.x, r.y, r.z, u.d, u.i, u.f)
+        raise GeomagError(f"{chart} has no field at {lat:.3f}, {lon:.3f}, {year:.2f}: {exc}") from exc
+    return EarthField(model, lat, lon, alt_hm * 100.0, year, r.x, r.y, r.z, *sigma, chart=chart)
 
 
 def earth_field(

@@ -175,7 +175,7 @@ def local_field_json(cal: Calibration) -> dict[str, Any]:
         "intensity_anomaly_sigma_pct": _num(a.intensity_sigma_pct, 4),
         "estimated": list(a.estimated),
         "not_estimated": dict(a.not_estimated),
-        "chart": {"model": _model_name(ef.model),
+        "chart": {"model": ef.chart,
                   "declination_deg": _num(ef.declination_deg, 4),
                   "inclination_deg": _num(ef.inclination_deg, 4),
                   "intensity_nT": _num(ef.total_nT, 1),
@@ -183,10 +183,6 @@ def local_field_json(cal: Calibration) -> dict[str, Any]:
                   "inclination_sigma_deg": _num(ef.inclination_sigma_deg, 4),
                   "intensity_sigma_nT": _num(ef.intensity_sigma_nT, 1)},
     }
-
-
-def _model_name(model: str) -> str:
-    return "WMMHR2025" if model == "wmmhr" else "WMM2025"
 
 
 def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
@@ -197,7 +193,7 @@ def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
         "source": source,
         "status": cal.status,
         "earth_field": {
-            "model": _model_name(ef.model),
+            "model": ef.chart,
             "north_nT": _num(ef.north_nT, 1), "east_nT": _num(ef.east_nT, 1),
             "down_nT": _num(ef.down_nT, 1), "declination_deg": _num(ef.declination_deg, 3),
             "inclination_deg": _num(ef.inclination_deg, 3), "lat_deg": _num(ef.lat_deg, 5),
@@ -240,7 +236,7 @@ def deviation_text(cal: Calibration) -> str:
     buf = io.StringIO()
     ef = cal.earth_field
     buf.write(f"Deviation card (δ = magnetic − compass heading, degrees, level ship)\n"
-              f"Earth field {ef.model.upper()}: H {ef.horizontal_nT:.0f} nT, Z {ef.down_nT:.0f} nT,"
+              f"Earth field {ef.chart}: H {ef.horizontal_nT:.0f} nT, Z {ef.down_nT:.0f} nT,"
               f" declination {ef.declination_deg:+.2f}°, inclination {ef.inclination_deg:.2f}°\n")
     if cal.reference.circular:
         buf.write("WARNING: circular reference (" + cal.reference.reason + ")\n")
@@ -528,7 +524,7 @@ def local_field_line(cal: Calibration) -> str:
 def summary(cal: Calibration, paths: dict[str, Path] | None = None) -> str:
     lines = []
     ef = cal.earth_field
-    lines.append(f"Earth field ({ef.model.upper()}, {ef.lat_deg:.3f}, {ef.lon_deg:.3f}, "
+    lines.append(f"Earth field ({ef.chart}, {ef.lat_deg:.3f}, {ef.lon_deg:.3f}, "
                  f"{ef.decimal_year:.2f}): H {ef.horizontal_nT:.0f} nT, Z {ef.down_nT:.0f} nT, "
                  f"declination {ef.declination_deg:+.2f}°")
     lines.append(f"Reference yaw: {cal.reference.yaw_source} ({cal.reference.reason})")

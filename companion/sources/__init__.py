@@ -81,6 +81,8 @@ class LogData:
     unix_offset_s: float  # unix time = t_s + unix_offset_s (NaN when the log has no clock)
     unix_offset_source: str  # "SYSTEM_TIME", "GPS", "tlog", or "none"
     counts: dict[str, int] = field(default_factory=dict)  # messages read, by type
+    log_format: str = ""  # what was recognised, e.g. "DataFlash .bin, TimeMS era (before 3.3)"
+    firmware: str = ""  # the vehicle's own words where the log has them ("ArduCopter V3.2.1")
 
     @property
     def params(self) -> dict[str, float]:

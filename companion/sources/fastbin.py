@@ -75,14 +75,16 @@ INTEGER = set("bBhHiIMqQ")
 STRING = set("nNZ")
 
 # columns read per message: name -> kind ("num", "int", "str"); optional ones with a "?"
-_MAG = {"TimeUS": "num", "MagX": "num", "MagY": "num", "MagZ": "num", "I?": "num"}
+_TIME = {"TimeUS?": "num", "TimeMS?": "num"}  # one of them, or none (dataflash.time_column)
+_MAG = {**_TIME, "MagX": "num", "MagY": "num", "MagZ": "num", "I?": "num"}
 COLUMNS = {
     **{m: _MAG for m in dataflash.MAG_MESSAGES},
-    "ATT": {"TimeUS": "num", "Roll": "num", "Pitch": "num", "Yaw": "num"},
-    "GPS": {"TimeUS": "num", "I?": "num", "Status": "num", "Lat": "num", "Lng": "num",
-            "Alt": "num", "Spd": "num", "GCrs": "num", "Yaw?": "num", "GWk": "int",
-            "GMS": "int"},
-    "PARM": {"TimeUS": "num", "Name": "str", "Value": "num"},
+    "ATT": {**_TIME, "Roll": "num", "Pitch": "num", "Yaw": "num"},
+    "GPS": {**_TIME, "T?": "num", "I?": "num", "Status": "num", "Lat": "num", "Lng": "num",
+            "Alt": "num", "Spd": "num", "GCrs": "num", "Yaw?": "num", "GWk?": "int",
+            "GMS?": "int", "Week?": "int"},
+    "PARM": {**_TIME, "Name": "str", "Value": "num"},
+    "MSG": {"Message": "str"},
 }
 
 
@@ -340,7 +342,8 @@ def log_data(raw: bytes, name: str, *, resync: bool = False) -> LogData:
         raise LogError(f"{name}: not a MAVLink telemetry log or DataFlash log "
                        "(no FMT records)")
 
-    ids = sorted({name_to_id[m] for m in dataflash.MESSAGES if m in name_to_id})
+    firmware = _firmware(data, fmts, name_to_id, pos, mtype)
+    ids = sorted({name_to_id[m] for m in dataflash.MESSAGES if m in name_to_id and m != "MSG"})
     sel = np.flatnonzero(np.isin(mtype, ids))
     if len(sel):
         flen = np.zeros(256, np.int64)
@@ -351,24 +354,34 @@ def log_data(raw: bytes, name: str, *, resync: bool = False) -> LogData:
             sel = sel[:cut[0]]
     sel_pos, sel_type = pos[sel], mtype[sel]
 
-    # file order over all read records: the boot clock ticks at each
+    # file order over all read records: the boot clock ticks at each timed one
     recs: dict[int, _Records] = {}
     rank: dict[int, IntArray] = {}
-    times = np.empty(len(sel), np.float64)
+    times = np.full(len(sel), np.nan)
     for t in ids:
         k = np.flatnonzero(sel_type == t)
         if len(k) == 0:
             continue
         rank[t] = k
     first = sorted(rank, key=lambda t: rank[t][0])
-    for t in first:
-        if "TimeUS" not in fmts[t].colhash:
-            raise LogError(f"{fmts[t].name} records have no TimeUS "
-                           "(DataFlash logs before ArduPilot 3.3 are not supported)")
+    time_col = ""
     for t in first:
         recs[t] = _Records(data, fmts[t], sel_pos[rank[t]])
-        times[rank[t]] = recs[t].value("TimeUS") * 1e-6
-    boot_all = st.boot_indices(times)
+        col = dataflash.time_column(fmts[t].name, fmts[t].columns)
+        if col is not None:
+            times[rank[t]] = recs[t].value(col[0]) * col[1]
+            if fmts[t].name != "PARM" and fmts[t].name != "GPS":
+                time_col = time_col or col[0]
+        elif fmts[t].name != "PARM":  # ArduPilot 3.0: DFReader's path says what is missing
+            raise _Fallback(f"{fmts[t].name} records have no time")
+    timed = np.isfinite(times)
+    boot_timed = st.boot_indices(times[timed])
+    # an untimed record (PARM before 3.3) takes the last timed record's time and boot
+    last = np.maximum.accumulate(np.where(timed, np.arange(len(times)), -1))
+    times = np.where(last >= 0, times[np.maximum(last, 0)], np.nan)
+    boot_all = np.zeros(len(times), np.int64)
+    boot_all[timed] = boot_timed
+    boot_all = np.where(last >= 0, boot_all[np.maximum(last, 0)], 0)
     counts = {fmts[t].name: len(rank[t]) for t in first}
 
     mag: dict[int, list[Array]] = {}
@@ -391,16 +404,20 @@ def log_data(raw: bytes, name: str, *, resync: bool = False) -> LogData:
             gps.append(np.column_stack([
                 k, tt, bb, r.value("Lat"), r.value("Lng"), r.value("Alt"), r.value("Status"),
                 r.value("Spd"), r.value("GCrs"), yaw])[keep])
-            week = r.raw("GWk").astype(np.int64)
-            good = keep & (week > 0)
-            unix = ((st.GPS_EPOCH_UNIX_S + week[good] * st.WEEK_S).astype(f64)
-                    + r.raw("GMS")[good].astype(np.int64).astype(f64) * 1e-3 - st.GPS_LEAP_S)
-            gps_unix.append(np.column_stack([k[good], bb[good], unix - tt[good]]))
+            wcols = dataflash.gps_week_columns(r.fmt.columns)
+            if wcols is not None:
+                week = r.raw(wcols[0]).astype(np.int64)
+                good = keep & (week > 0)
+                unix = ((st.GPS_EPOCH_UNIX_S + week[good] * st.WEEK_S).astype(f64)
+                        + r.raw(wcols[1])[good].astype(np.int64).astype(f64) * 1e-3
+                        - st.GPS_LEAP_S)
+                gps_unix.append(np.column_stack([k[good], bb[good], unix - tt[good]]))
         elif nm == "PARM":
             col = r.fmt.colhash["Name"]
             for kk, t_s, b, pid, v in zip(k.tolist(), tt.tolist(), boot_all[k].tolist(),
                                           r.raw("Name").tolist(), r.value("Value").tolist(),
                                           strict=True):
+                t_s = t_s if math.isfinite(t_s) else math.nan  # one NaN, as DFReader's path
                 events.append((kk, ParamEvent(t_s=t_s, boot=b, name=_string(pid, r.fmt, col),
                                               value=float(v))))
         else:
@@ -430,8 +447,31 @@ def log_data(raw: bytes, name: str, *, resync: bool = False) -> LogData:
         param_events=tuple(e for _, e in events),
         unix_offset_s=st.unix_offset_s(offsets), unix_offset_source="GPS" if len(offsets)
         else "none",
-        counts=counts,
+        counts=counts, log_format=dataflash.log_format(".bin", time_col), firmware=firmware,
     )
+
+
+MSG_SCAN = 200  # MSG records looked at for the firmware's name (it is among the first)
+
+
+def _firmware(data: Bytes, fmts: dict[int, Any], name_to_id: dict[str, int], pos: IntArray,
+              mtype: IntArray) -> str:
+    """The firmware named by the log's first MSG records, as :func:`dataflash.firmware_of`."""
+    t = name_to_id.get("MSG")
+    if t is None:
+        return ""
+    f = fmts[t]
+    col = f.colhash.get("Message")
+    if col is None or f.msg_fmts[col] not in STRING:
+        return ""
+    for ofs in pos[mtype == t][:MSG_SCAN].tolist():
+        if ofs + f.len > data.size:
+            break
+        e = struct.unpack_from(f.msg_struct, data, ofs + 3)
+        found = dataflash.firmware_of(_string(e[col], f, col))
+        if found:
+            return found
+    return ""
 
 
 def _string(b: bytes, fmt: Any, col: int) -> str:

@@ -1,7 +1,8 @@
 """``read_log(path)``: a recorded log of either kind -> :class:`LogData`, or one clear LogError.
 
 The kind is told by content: a DataFlash log opens with a record header ``A3 95`` (its first
-FMT record), a tlog with an 8-byte time then a MAVLink marker ``FD``/``FE``. A ``.tlog`` whose
+FMT record), a text DataFlash dump with an ``FMT,`` line (after a short preamble), a tlog with
+an 8-byte time then a MAVLink marker ``FD``/``FE``. A ``.tlog`` whose
 start is damaged is still tried as a tlog (the readers resynchronise on the next packet); a
 ``.bin`` must open like one, since DFReader prints a line to stderr for every byte it cannot
 place. A log must give at least one compass and the attitude; the error names the messages
@@ -10,7 +11,8 @@ that were looked for.
 Tlogs are read by :mod:`companion.sources.fasttlog` and .bin logs by
 :mod:`companion.sources.fastbin` (numpy, the default) or, with ``reader="pymavlink"``, by
 :mod:`companion.sources.tlog` and :mod:`companion.sources.dataflash`, the references they
-reproduce. The fast .bin reader reads on past a damaged record (``resync``) where DFReader stops
+reproduce; text dumps by DFReader_text (:mod:`companion.sources.dataflash`) whichever reader
+is asked for. The fast .bin reader reads on past a damaged record (``resync``) where DFReader stops
 and drops the rest of the log: one flipped type byte must not cost the whole flight.
 """
 
@@ -22,11 +24,13 @@ from pathlib import Path
 
 from companion.sources import LogData, LogError, dataflash, fastbin, fasttlog, tlog
 
-HEAD_BYTES = 16
+HEAD_BYTES = dataflash.TEXT_PREAMBLE_BYTES
 Reader = Callable[[str], LogData]
 TLOG_READERS: dict[str, Reader] = {"fast": fasttlog.read_tlog_fast, "pymavlink": tlog.read_tlog}
 BIN_READERS: dict[str, Reader] = {"fast": lambda p: fastbin.read_dataflash_fast(p, resync=True),
                                   "pymavlink": dataflash.read_dataflash}
+TEXT_READERS: dict[str, Reader] = {"fast": dataflash.read_dataflash,
+                                    "pymavlink": dataflash.read_dataflash}
 SUFFIXES = {".tlog": "tlog"}
 MAG_MESSAGES = {"tlog": tuple(tlog.MAG_MESSAGES), "bin": dataflash.MAG_MESSAGES}
 ATTITUDE_MESSAGES = {"tlog": tlog.ATTITUDE_MESSAGES, "bin": dataflash.ATTITUDE_MESSAGES}
@@ -44,16 +48,19 @@ def read_log(path: str | os.PathLike[str], *, reader: str = "fast") -> LogData:
     kind = log_kind(head, p.suffix)
     if kind is None:
         raise LogError(f"{p}: not a MAVLink telemetry log or DataFlash log")
-    read = TLOG_READERS[reader] if kind == "tlog" else BIN_READERS[reader]
+    read = {"tlog": TLOG_READERS, "bin": BIN_READERS, "text": TEXT_READERS}[kind][reader]
     data = read(str(p))
     require_streams(data)
     return data
 
 
 def log_kind(head: bytes, suffix: str = "") -> str | None:
-    """"tlog", "bin" or None from a file's first bytes, else (tlog only) from its extension."""
+    """"tlog", "bin", "text" (a DataFlash text dump) or None from a file's first bytes, else
+    (tlog only) from its extension."""
     if dataflash.is_dataflash(head):
         return "bin"
+    if dataflash.is_text_dataflash(head):
+        return "text"
     if tlog.is_tlog(head):
         return "tlog"
     return SUFFIXES.get(suffix.lower())
