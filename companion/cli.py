@@ -14,6 +14,7 @@ from companion import __version__
 from companion.ardupilot import ParamError
 from companion.estimation.fit import FitError
 from companion.geomag import GeomagError
+from companion.insufficient import InsufficientMotion
 from companion.pipeline import Settings
 from companion.sources import LogError
 
@@ -336,6 +337,9 @@ def main(argv: list[str] | None = None) -> int:
 
             return run_demo(DemoConfig(args.scenario, args.speedup, args.seed, args.timeout,
                                        args.out))
+    except InsufficientMotion as exc:  # a fit the motion could not make: named, exit 3
+        print(f"companion: not calibrated: {exc}", file=sys.stderr)
+        return EXIT_INSUFFICIENT
     except (LogError, ParamError, FitError, GeomagError, UsageError, ValueError) as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return EXIT_INPUT

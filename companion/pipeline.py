@@ -15,7 +15,7 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from companion import ardupilot, frames, geomag, model, quality
+from companion import ardupilot, frames, geomag, insufficient, model, quality
 from companion.estimation.fit import OBSERVED_RATIO, FitError, PoissonFit, Prior, fit_poisson
 from companion.estimation.observability import (ErrorBudget, Observability, error_budget,
                                                 observability)
@@ -350,8 +350,9 @@ def calibrate_samples(samples: list[CompassSamples], params: dict[str, float],
     mid = len(samples[0]) // 2
     ef = geomag.earth_field(float(samples[0].lat_deg[mid]), float(samples[0].lon_deg[mid]), 0.0,
                             decimal_year, settings.field_model)
-    results = realise_all(per_compass(lambda s: fit_compass(s, settings, reference, params, ef),
-                                      samples),
+    results = realise_all(per_compass(lambda s: insufficient.fitting(
+        s.index, lambda: _angles(s),
+        lambda: fit_compass(s, settings, reference, params, ef)), samples),
                           params, settings, reference.measured, ef.declination_sigma_deg)
     for r in results:
         warnings.extend(r.solution.warnings)
@@ -388,6 +389,10 @@ def lag_of(s: CompassSamples, vertical_only: bool = False) -> LagEstimate:
         return estimate_lag_vertical(s.t_s, s.boot, s.roll_rad, s.pitch_rad, s.raw_mG,
                                      free.model, s.field_ned_mG[:, 2], free.weights)
     return estimate_lag(s.t_s, s.boot, earth_body, s.raw_mG, fit.model, fit.weights)
+
+
+def _angles(s: CompassSamples) -> tuple[Array, Array, Array, Array]:
+    return s.t_s, s.yaw_rad, s.roll_rad, s.pitch_rad
 
 
 def gps_yaw_track(log: LogData) -> YawTrack | None:
@@ -444,7 +449,8 @@ def calibrate(log: LogData, settings: Settings = Settings(),
 
     def lagged_or_why(mag: MagStream) -> CompassSamples | LogError | FitError:
         try:
-            return lagged(mag)
+            return insufficient.fitting(mag.index, lambda: _angles(aligned(mag, 0.0)),
+                                        lambda: lagged(mag))
         except (LogError, FitError) as exc:  # this compass's data, or the whole log's
             return exc
 
@@ -457,5 +463,7 @@ def calibrate(log: LogData, settings: Settings = Settings(),
         float(np.median(samples[0].t_s)) + log.unix_offset_s)
     cal = calibrate_samples(samples, params, settings, year, reference)
     said = ([quality.describe_stray(found, stray)] if stray else []) + (
-        [quality.describe_missing(missing)] if missing else []) + left_out
+        [quality.describe_missing(missing)] if missing else []) + left_out + [
+        quality.describe_firmware(s.index, era) for s in samples
+        if (era := quality.firmware_without(s.index, params))]
     return replace(cal, warnings=(*said, *cal.warnings)) if said else cal

@@ -410,15 +410,50 @@ def describe_stray(samples_by_index: dict[int, int], stray: tuple[int, ...]) -> 
             f"out of range to be a compass (damaged instance numbers?): {listed}")
 
 
+def firmware_without(index: int, params: dict[str, float]) -> tuple[str, ...]:
+    """Correction parameters of compass ``index`` that the vehicle's firmware does not have, by
+    what the log holds: no COMPASS_DIA*/ODI* of any compass (before ArduPilot 3.3, whose
+    compass calibrator brought them), or no COMPASS_ORIENTn where neither COMPASS_DIAn nor
+    COMPASS_EXTERNn shows a firmware that has it (compass 2 before 3.3). ArduPilot applies no
+    such term there: it is the identity, not a lost value."""
+    n = ardupilot.names(index)
+    if not any(k.startswith("COMPASS_") for k in params):
+        return ()
+    out: list[str] = []
+    if not any(k.startswith(("COMPASS_DIA", "COMPASS_ODI")) for k in params):
+        out += [n[k] + axis for k in ("dia", "odi") for axis in "XYZ"]
+    has_orient = n["orient"] in params or n["dia"] + "X" in params or (
+        index > 1 and n["external"] in params)
+    if not has_orient:
+        out.append(n["orient"])
+    return tuple(out)
+
+
+def describe_firmware(index: int, absent: tuple[str, ...]) -> str:
+    """One line: the firmware era recognised from the parameters it lacks."""
+    eras = []
+    if any("_DIA" in a or "_ODI" in a for a in absent):
+        eras.append("no COMPASS_DIA/ODI (firmware before ArduPilot 3.3): soft-iron matrix "
+                    "taken as the identity")
+    if any("ORIENT" in a for a in absent):
+        eras.append(f"no {ardupilot.names(index)['orient']} in this firmware: orientation "
+                    "taken as none")
+    return f"compass {index}: " + "; ".join(eras)
+
+
 def missing_compass_params(index: int, params: dict[str, float]) -> tuple[str, ...]:
     """Correction parameters of compass ``index`` missing from a log that has the others (a
     PARAM_VALUE lost to a damaged packet): without them the vehicle's correction cannot be
     undone, and a default in their place would be silently wrong. Empty when the log has all of
-    them, or none (then the defaults are assumed, and said so)."""
+    them, or none (then the defaults are assumed, and said so). Parameters the firmware does not
+    have (:func:`firmware_without`) are not missing: ArduPilot applies no such term."""
     n = ardupilot.names(index)
-    wanted = [n[k] + axis for k in ("ofs", "dia", "odi") for axis in "XYZ"] + [n["orient"]]
+    absent = set(firmware_without(index, params))
+    wanted = [w for w in [n[k] + axis for k in ("ofs", "dia", "odi") for axis in "XYZ"]
+              + [n["orient"]] if w not in absent]
     have = [w in params for w in wanted]
-    return () if all(have) or not any(have[:9]) else tuple(
+    core = [h for w, h in zip(wanted, have) if w != n["orient"]]  # OFS, DIA, ODI
+    return () if all(have) or not any(core) else tuple(
         w for w, h in zip(wanted, have) if not h)
 
 

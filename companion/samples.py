@@ -121,6 +121,73 @@ class _Attitude:
     boot: NDArray[np.int64]
     rpy_rad: Array  # (M, 3)
     jump_after: NDArray[np.bool_]
+    rpy_rate_rad_s: Array | None = None  # (M, 3) Euler angle rates, from the body rates
+
+
+def euler_rates(rpy_rad: Array, pqr_rad_s: Array) -> Array:
+    """(M, 3) rates of roll, pitch, yaw (ZYX Euler angles) from body rates p, q, r:
+    φ' = p + (q sin φ + r cos φ) tan θ, θ' = q cos φ − r sin φ, ψ' = (q sin φ + r cos φ)/cos θ."""
+    phi, theta = rpy_rad[:, 0], rpy_rad[:, 1]
+    p, q, r = pqr_rad_s.T
+    qr = q * np.sin(phi) + r * np.cos(phi)
+    return np.stack([p + qr * np.tan(theta), q * np.cos(phi) - r * np.sin(phi),
+                     qr / np.cos(theta)], axis=1)
+
+
+# Alignment of a sparse attitude stream (telemetry at 1-4 Hz): a magnetometer sample between two
+# attitude samples further apart than the gap always taken (``max_gap_s``) is still aligned when
+# the interpolation's estimated error is at most ALIGN_MAX_ERROR_DEG on every angle, up to
+# ALIGN_MAX_GAP_S (a ship rolls with a period of several seconds). With the attitude's own rates
+# (ATTITUDE rollspeed...) the interpolation over such a gap is cubic Hermite and its error is estimated from how
+# far the rates disagree with the step (the trapezoid rule's residual, /8); without them it is
+# linear and its error h²|θ''|/8, with θ'' from the divided differences of the neighbours.
+ALIGN_MAX_GAP_S = 2.0
+ALIGN_MAX_ERROR_DEG = 0.2
+
+
+def _sparse_attitude_at(a: _Attitude, t: Array, boot: NDArray[np.int64], max_gap_s: float
+                        ) -> tuple[Array, NDArray[np.bool_]]:
+    """(roll, pitch, yaw) (N, 3) at ``t`` and validity, for gaps up to ALIGN_MAX_GAP_S judged
+    by the estimated interpolation error (see above); gaps up to ``max_gap_s`` always valid."""
+    out = np.full((len(t), 3), np.nan)
+    ok = np.zeros(len(t), dtype=bool)
+    tol = np.radians(ALIGN_MAX_ERROR_DEG)
+    src_rows = dict(quality.rows_by_value(a.boot))
+    for b, dst in quality.rows_by_value(boot):
+        src = src_rows.get(b)
+        if src is None:
+            continue
+        ts, ys = a.t_s[src], a.rpy_rad[src]
+        if len(ts) < 2:
+            continue
+        td = t[dst]
+        hi = np.clip(np.searchsorted(ts, td, side="right"), 1, len(ts) - 1)
+        lo = hi - 1
+        h = ts[hi] - ts[lo]
+        s = np.clip((td - ts[lo]) / np.maximum(h, 1e-9), 0.0, 1.0)[:, None]
+        dy = ys[hi] - ys[lo]
+        y = ys[lo] + dy * s  # linear within max_gap_s, as always
+        wide = (h > max_gap_s)[:, None]
+        if a.rpy_rate_rad_s is not None and np.all(np.isfinite(a.rpy_rate_rad_s[src])):
+            m0, m1 = a.rpy_rate_rad_s[src][lo], a.rpy_rate_rad_s[src][hi]
+            hh = h[:, None]
+            hermite = (ys[lo] * (2 * s**3 - 3 * s**2 + 1) + m0 * hh * (s**3 - 2 * s**2 + s)
+                       + ys[hi] * (-2 * s**3 + 3 * s**2) + m1 * hh * (s**3 - s**2))
+            y = np.where(wide, hermite, y)
+            err = np.abs(dy - hh * (m0 + m1) / 2.0) / 8.0
+        else:
+            curv = np.zeros_like(ys)  # |θ''| at each source row from its neighbours
+            if len(ts) >= 3:
+                d1 = np.diff(ys, axis=0) / np.maximum(np.diff(ts), 1e-9)[:, None]
+                c = 2.0 * np.abs(np.diff(d1, axis=0)) / np.maximum(ts[2:] - ts[:-2], 1e-9)[:, None]
+                curv[1:-1] = c
+                curv[0], curv[-1] = c[0], c[-1]
+            err = (h**2)[:, None] * np.maximum(curv[lo], curv[hi]) / 8.0
+        inside = (td >= ts[0]) & (td <= ts[-1])
+        valid = inside & ((h <= max_gap_s) | ((h <= ALIGN_MAX_GAP_S) & np.all(err <= tol, 1)))
+        out[dst] = y
+        ok[dst] = valid
+    return out, ok
 
 
 _ATTITUDE: "weakref.WeakKeyDictionary[AttitudeStream, _Attitude]" = weakref.WeakKeyDictionary()
@@ -136,9 +203,9 @@ def _attitude(att: AttitudeStream) -> _Attitude:
         boot, yaw = att.boot[k], att.yaw_rad[k].copy()
         for _, rows in quality.rows_by_value(boot):
             yaw[rows] = np.unwrap(yaw[rows])
-        ready = _Attitude(aq, att.t_s[k], boot,
-                          np.stack([att.roll_rad[k], att.pitch_rad[k], yaw], axis=1),
-                          aq.jump_after[k])
+        rpy = np.stack([att.roll_rad[k], att.pitch_rad[k], yaw], axis=1)
+        rates = None if att.rates_rad_s is None else euler_rates(rpy, att.rates_rad_s[k])
+        ready = _Attitude(aq, att.t_s[k], boot, rpy, aq.jump_after[k], rates)
         _ATTITUDE[att] = ready
     return ready
 
@@ -154,7 +221,7 @@ def attitude_at(att: AttitudeStream, t: Array, boot: NDArray[np.int64], max_gap_
     and which fell across an attitude jump (not valid either). Rows that
     :func:`quality.attitude_quality` rejects (non-finite, out of time order) are left out."""
     a = _attitude(att)
-    out, ok = interpolate(a.t_s, a.boot, a.rpy_rad, t - lag_s, boot, max_gap_s)
+    out, ok = _sparse_attitude_at(a, t - lag_s, boot, max_gap_s)
     jumped = ok & crosses(a.t_s, a.boot, a.jump_after, t - lag_s, boot)
     return out, ok & ~jumped, jumped
 

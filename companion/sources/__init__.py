@@ -47,6 +47,8 @@ class AttitudeStream:
     roll_rad: Array
     pitch_rad: Array
     yaw_rad: Array  # as the vehicle reports it (true heading from its EKF), wrapped
+    rates_rad_s: Array | None = None  # (N, 3) body rates p, q, r (ATTITUDE rollspeed,
+    # pitchspeed, yawspeed); None where the log has none (DataFlash ATT)
 
 
 @dataclass(frozen=True, eq=False)

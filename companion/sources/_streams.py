@@ -24,6 +24,8 @@ WEEK_S = 604_800
 
 MagRow = tuple[float, int, float, float, float]  # t_s, boot, x, y, z (mG)
 AttitudeRow = tuple[float, int, float, float, float]  # t_s, boot, roll, pitch, yaw
+# t_s, boot, roll, pitch, yaw, p, q, r (body rates, rad/s)
+AttitudeRateRow = tuple[float, int, float, float, float, float, float, float]
 # t_s, boot, lat_deg, lon_deg, alt_m, fix_type, speed_m_s, course_deg, yaw_deg
 GpsRow = tuple[float, int, float, float, float, int, float, float, float]
 OffsetRow = tuple[int, float]  # boot, unix_s - t_s
@@ -69,15 +71,18 @@ def mag_stream(index: int, message: str, rows: Sequence[MagRow] | Array) -> MagS
 def attitude_stream(rows: Sequence[AttitudeRow] | Array, *,
                     degrees: bool = False) -> AttitudeStream:
     """Attitude from rows in radians, or in degrees (then yaw is wrapped to [-pi, pi) as
-    MAVLink ATTITUDE has it; radians are kept as the vehicle sent them)."""
-    a = _table(rows, 5)
+    MAVLink ATTITUDE has it; radians are kept as the vehicle sent them). Rows of 8 carry the
+    body rates p, q, r (rad/s) after the angles (:data:`AttitudeRateRow`)."""
+    width = 8 if len(rows) and len(rows[0]) == 8 else 5
+    a = _table(rows, width)
     angles = a[:, 2:5].copy()
     if degrees:
         angles = np.radians(angles)
         angles[:, 2] = frames.wrap_pi(angles[:, 2])
     return AttitudeStream(t_s=a[:, 0].copy(), boot=a[:, 1].astype(np.int64),
                           roll_rad=angles[:, 0].copy(), pitch_rad=angles[:, 1].copy(),
-                          yaw_rad=angles[:, 2].copy())
+                          yaw_rad=angles[:, 2].copy(),
+                          rates_rad_s=a[:, 5:8].copy() if width == 8 else None)
 
 
 def gps_stream(rows: Sequence[GpsRow] | Array) -> GpsStream:

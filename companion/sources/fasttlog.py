@@ -429,7 +429,8 @@ def _rows_to_log_data(p: dict[str, _Packets], record_s: Array, name: str) -> Log
         mag[m] = np.column_stack([t, b, x["xmag"], x["ymag"], x["zmag"]]).astype(f64)
     t, b = timed("ATTITUDE")
     x = p["ATTITUDE"].fields
-    attitude = np.column_stack([t, b, x["roll"], x["pitch"], x["yaw"]]).astype(f64)
+    attitude = np.column_stack([t, b, x["roll"], x["pitch"], x["yaw"], x["rollspeed"],
+                                x["pitchspeed"], x["yawspeed"]]).astype(f64)
 
     x = p["GPS_RAW_INT"].fields
     clock_t, clock_boot = clock("GPS_RAW_INT")

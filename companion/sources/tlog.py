@@ -13,7 +13,8 @@ libraries/AP_GPS/AP_GPS.cpp):
   71.6 min; unwrapped here against the other messages' millisecond clock).
 - SCALED_IMU2 / SCALED_IMU3 x/y/zmag: compasses 2 and 3, ``time_boot_ms``; sent with a zero
   field when the vehicle has no such compass, so all-zero samples are dropped.
-- ATTITUDE roll/pitch/yaw (rad, yaw in [-pi, pi]), ``time_boot_ms``.
+- ATTITUDE roll/pitch/yaw (rad, yaw in [-pi, pi]), rollspeed/pitchspeed/yawspeed (body rates,
+  rad/s), ``time_boot_ms``.
 - GPS_RAW_INT: ``time_usec`` is ``last_fix_time_ms * 1000``, the boot time of the last fix
   (0 before the first fix: then the boot time of the last timed message is used); lat/lon
   degE7, alt mm, vel cm/s, cog cdeg (UINT16_MAX unknown); yaw cdeg, 0 = not configured,
@@ -149,7 +150,7 @@ class _Collector:
         self.clock = st.BootClock()
         self.counts: Counter[str] = Counter()
         self.mag: dict[str, list[st.MagRow]] = {m: [] for m in MAG_MESSAGES}
-        self.attitude: list[st.AttitudeRow] = []
+        self.attitude: list[st.AttitudeRateRow] = []
         self.gps: list[st.GpsRow] = []
         self.global_position: list[st.GpsRow] = []
         self.params: list[ParamEvent] = []
@@ -187,7 +188,8 @@ class _Collector:
 
     def _attitude(self, msg: Message) -> None:
         t = msg.time_boot_ms * 1e-3
-        self.attitude.append((t, self._tick(msg, t), msg.roll, msg.pitch, msg.yaw))
+        self.attitude.append((t, self._tick(msg, t), msg.roll, msg.pitch, msg.yaw,
+                              msg.rollspeed, msg.pitchspeed, msg.yawspeed))
 
     def _gps_raw_int(self, msg: Message) -> None:
         us = msg.time_usec
@@ -231,7 +233,7 @@ class _Collector:
 
 
 def log_data(path: str, *, mag: Mapping[str, Sequence[st.MagRow] | Array],
-             attitude: Sequence[st.AttitudeRow] | Array, gps: Sequence[st.GpsRow] | Array,
+             attitude: Sequence[st.AttitudeRateRow] | Array, gps: Sequence[st.GpsRow] | Array,
              global_position: Sequence[st.GpsRow] | Array, params: Sequence[ParamEvent],
              system_time: Sequence[st.OffsetRow] | Array,
              gps_unix: Sequence[st.OffsetRow] | Array,

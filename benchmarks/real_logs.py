@@ -1,0 +1,223 @@
+"""`companion replay` over a folder of real logs: what each log was recognised as and how it ended.
+
+    .venv/bin/python benchmarks/real_logs.py ../shared/real-logs [--out benchmarks/real_logs_results.md]
+
+Every log (.bin/.BIN, .tlog, text .log) under DIR is replayed as a user would (a subprocess of
+`companion replay`, two at a time, each with a time limit), and a table row says: the format and
+firmware the reader recognised, the outcome (exit code) and why (the error line, or the motion
+missing), per compass the predicted heading error, the fit's residual, the heading reference and
+the hard iron, and the wall time. The summary counts the outcomes and checks the goal of issue
+13: of the logs with magnetometer and attitude data, the share that end in exit 0 or in exit 3
+with the missing motion named; no traceback; no replay over ``SLOW_S``; exit 2 only where the
+log has no magnetometer or no attitude.
+
+Logs are read in place and never copied (their licences differ).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+COMPANION = [sys.executable, "-m", "companion"]
+SUFFIXES = {".bin", ".tlog", ".log"}
+SLOW_S = 10.0  # the goal: no replay over this
+TIMEOUT_S = 60.0  # a replay still running then is stopped and counted as a timeout
+WORKERS = 2
+MOTION_WORDS = re.compile(r"\b(turn|roll|pitch|heading|motion|tilt|samples)\b", re.I)
+
+
+@dataclass
+class Outcome:
+    path: str
+    log_format: str = ""
+    firmware: str = ""
+    has_mag: bool = False
+    has_attitude: bool = False
+    exit_code: int | None = None  # None: timed out
+    why: str = ""
+    traceback: bool = False
+    wall_s: float = 0.0
+    compasses: list[dict[str, object]] = field(default_factory=list)
+    reference: str = ""
+
+    @property
+    def usable(self) -> bool:
+        """Has magnetometer and attitude data (the goal's denominator)."""
+        return self.has_mag and self.has_attitude
+
+    @property
+    def motion_named(self) -> bool:
+        return self.exit_code == 3 and bool(MOTION_WORDS.search(self.why))
+
+    @property
+    def good(self) -> bool:
+        """Exit 0, or exit 3 with the missing motion named."""
+        return self.exit_code == 0 or self.motion_named
+
+
+def logs_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in SUFFIXES)
+
+
+def recognise(path: Path) -> tuple[str, str, bool, bool, str]:
+    """(format, firmware, has magnetometer, has attitude, reader error) as the reader sees it."""
+    from companion.sources import LogError
+    from companion.sources.read import read_log
+
+    try:
+        data = read_log(path)
+    except LogError as exc:
+        text = str(exc)
+        no_mag = "no magnetometer" in text
+        no_att = "no attitude" in text
+        return "", "", not no_mag, not no_att and not no_mag, text
+    return data.log_format or data.kind, data.firmware, bool(data.mags), \
+        len(data.attitude.t_s) > 0, ""
+
+
+def replay(path: Path, timeout_s: float = TIMEOUT_S) -> Outcome:
+    """One `companion replay` of a log, in a subprocess, into a temporary folder."""
+    out = Outcome(str(path))
+    out.log_format, out.firmware, out.has_mag, out.has_attitude, _ = recognise(path)
+    with tempfile.TemporaryDirectory(prefix="real-log-") as tmp:
+        start = time.perf_counter()
+        try:
+            proc = subprocess.run([*COMPANION, "replay", str(path), "--out", tmp],
+                                  capture_output=True, text=True, timeout=timeout_s, cwd=ROOT,
+                                  env={**os.environ, "MPLBACKEND": "Agg"})
+        except subprocess.TimeoutExpired:
+            out.wall_s = time.perf_counter() - start
+            out.why = f"timed out after {timeout_s:.0f} s"
+            return out
+        out.wall_s = time.perf_counter() - start
+        out.exit_code = proc.returncode
+        out.traceback = "Traceback (most recent call last)" in proc.stderr + proc.stdout
+        errors = [ln.split(": ", 2)[-1] for ln in proc.stderr.splitlines()
+                  if ln.startswith(("companion: error:", "companion: not calibrated:"))]
+        out.why = errors[-1] if errors else ""
+        out.why = out.why.replace(str(path) + ": ", "")
+        cal = Path(tmp) / "calibration.json"
+        if cal.exists():
+            _from_json(out, json.loads(cal.read_text()))
+    return out
+
+
+def _from_json(out: Outcome, cal: dict) -> None:
+    out.reference = cal["reference"]["yaw_source"] + (" (circular)" if cal["reference"].get(
+        "circular") else "")
+    missing = []
+    for c in cal["compasses"]:
+        o, fit = c["observability"], c["fit"]
+        out.compasses.append({
+            "index": c["index"], "status": c["status"],
+            "predicted_deg": fit.get("predicted_heading_error_deg"),
+            "residual_mG": fit.get("residual_rms_mG"),
+            "hard_iron_mG": c["hard_iron_mG"], "samples": fit.get("samples_used"),
+        })
+        if c["status"] != "ok" and o.get("missing_motion"):
+            missing.append(f"compass {c['index']}: " + "; ".join(o["missing_motion"]))
+    if missing and not out.why:
+        out.why = "; ".join(missing)
+    if not out.why and out.exit_code == 0:
+        out.why = "calibrated"
+
+
+def _cell(text: str, width: int = 160) -> str:
+    text = text.replace("|", "/").replace("\n", " ")
+    return text if len(text) <= width else text[:width - 1] + "…"
+
+
+def _num(v: object, fmt: str) -> str:
+    return "—" if v is None else format(v, fmt)
+
+
+def table(results: list[Outcome], folder: Path) -> str:
+    rows = ["| log | format | firmware | exit | why | compass: predicted error °, residual mG, "
+            "hard iron mG | reference | wall s |", "|---|---|---|---:|---|---|---|---:|"]
+    for r in results:
+        comp = "<br>".join(
+            f"{c['index']}: {_num(c['predicted_deg'], '.2f')}, {_num(c['residual_mG'], '.1f')}, "
+            f"[{', '.join(f'{v:.0f}' for v in c['hard_iron_mG'])}]" for c in r.compasses) or "—"
+        code = "timeout" if r.exit_code is None else str(r.exit_code)
+        rows.append(f"| {_cell(str(Path(r.path).relative_to(folder)), 70)} | {_cell(r.log_format)}"
+                    f" | {_cell(r.firmware) or '—'} | {code}{' TRACEBACK' * r.traceback} | "
+                    f"{_cell(r.why)} | {comp} | {r.reference or '—'} | {r.wall_s:.1f} |")
+    return "\n".join(rows)
+
+
+def summary(results: list[Outcome]) -> tuple[str, bool]:
+    """The summary lines, and whether the goal holds."""
+    from collections import Counter
+
+    usable = [r for r in results if r.usable]
+    good = [r for r in usable if r.good]
+    codes = Counter("timeout" if r.exit_code is None else r.exit_code for r in results)
+    tracebacks = [r for r in results if r.traceback]
+    slow = [r for r in results if r.wall_s > SLOW_S]
+    bad_exit = [r for r in results if r.exit_code not in (0, 2, 3)]
+    wrong_2 = [r for r in results if r.exit_code == 2 and r.usable]
+    share = len(good) / len(usable) if usable else 1.0
+    reasons = Counter(_reason(r) for r in results if r.exit_code != 0)
+    lines = [
+        f"- logs: {len(results)}; with magnetometer and attitude data: {len(usable)}",
+        "- exits: " + ", ".join(f"{k}: {v}" for k, v in sorted(codes.items(), key=str)),
+        f"- of those with magnetometer and attitude: exit 0 or exit 3 naming the motion "
+        f"{len(good)}/{len(usable)} = {100 * share:.0f} % (goal ≥ 90 %)",
+        f"- tracebacks: {len(tracebacks)}; exits other than 0/2/3: {len(bad_exit)}; exit 2 with "
+        f"magnetometer and attitude data: {len(wrong_2)}",
+        f"- replays over {SLOW_S:.0f} s: {len(slow)}; slowest "
+        f"{max((r.wall_s for r in results), default=0):.1f} s",
+        "- not calibrated, by reason:",
+        *(f"  - {n}× {reason}" for reason, n in reasons.most_common()),
+    ]
+    ok = share >= 0.9 and not tracebacks and not slow and not bad_exit and not wrong_2
+    return "\n".join(lines), ok
+
+
+def _reason(r: Outcome) -> str:
+    """The why of a log without its numbers and compass (for counting)."""
+    why = re.sub(r"compass \d", "compass N", r.why)
+    why = re.sub(r"[-+]?\d+(\.\d+)?", "#", why)
+    return f"exit {'timeout' if r.exit_code is None else r.exit_code}: {_cell(why, 140)}"
+
+
+def run(folder: Path, workers: int = WORKERS, timeout_s: float = TIMEOUT_S) -> list[Outcome]:
+    logs = logs_in(folder)
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(lambda p: replay(p, timeout_s), logs))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("folder", type=Path)
+    p.add_argument("--out", type=Path, help="write the table and summary (markdown) here")
+    p.add_argument("--workers", type=int, default=WORKERS)
+    p.add_argument("--timeout-s", type=float, default=TIMEOUT_S)
+    args = p.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    start = time.perf_counter()
+    results = run(args.folder.resolve(), args.workers, args.timeout_s)
+    text, ok = summary(results)
+    doc = (f"# companion replay over {args.folder} ({len(results)} logs, "
+           f"{time.perf_counter() - start:.0f} s with {args.workers} workers)\n\n"
+           f"Command: `.venv/bin/python benchmarks/real_logs.py {args.folder}`\n\n"
+           f"## Summary\n\n{text}\n\n## Per log\n\n{table(results, args.folder.resolve())}\n")
+    if args.out:
+        args.out.write_text(doc)
+    print(doc if not args.out else text)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

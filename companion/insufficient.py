@@ -1,0 +1,62 @@
+"""A compass that cannot be fitted from the motion a log has: named, with the motion missing.
+
+Copters hovering, planes flying straight and short logs give the motion they give. When a fit
+cannot even be made (too few samples, a yaw-free solve that does not converge), the answer is
+not "unusable input" but "not enough motion" (exit 3): :class:`InsufficientMotion` names the
+compass, the fit's own reason, what was seen (samples, time, headings, roll and pitch) and the
+motion that would fix it, in the words of
+:func:`companion.estimation.observability.observability`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.estimation.fit import FitError
+from companion.estimation.observability import _missing_motion, heading_span_deg
+
+T = TypeVar("T")
+Array = NDArray[np.float64]
+
+
+class InsufficientMotion(FitError):
+    """Compass ``index`` could not be fitted from this motion; ``missing``: what would do."""
+
+    def __init__(self, index: int, message: str, missing: tuple[str, ...]) -> None:
+        super().__init__(message)
+        self.index = index
+        self.missing = missing
+
+
+def describe(index: int, cause: str, t_s: Array, yaw_rad: Array, roll_rad: Array,
+             pitch_rad: Array) -> InsufficientMotion:
+    """The refusal of compass ``index`` whose fit failed with ``cause`` on these samples."""
+    n = len(t_s)
+    if n == 0:
+        missing: tuple[str, ...] = ("needs magnetometer samples with attitude around them",)
+        seen = "no aligned samples"
+    else:
+        span = heading_span_deg(yaw_rad) if np.all(np.isfinite(yaw_rad)) else 0.0
+        rr = tuple(float(x) for x in np.degrees(np.percentile(roll_rad, [2, 98])))
+        pr = tuple(float(x) for x in np.degrees(np.percentile(pitch_rad, [2, 98])))
+        missing = _missing_motion(span, rr, pr, n)  # type: ignore[arg-type]
+        seen = (f"{n} samples over {float(np.ptp(t_s)):.0f} s, headings span {span:.0f}°, "
+                f"roll {rr[0]:+.1f}..{rr[1]:+.1f}°, pitch {pr[0]:+.1f}..{pr[1]:+.1f}°")
+    return InsufficientMotion(index, f"compass {index}: not enough motion to calibrate "
+                              f"({cause}); seen: {seen}; {'; '.join(missing)}", missing)
+
+
+def fitting(index: int, samples: Callable[[], tuple[Array, Array, Array, Array]],
+            fit: Callable[[], T]) -> T:
+    """``fit()``, with a FitError turned into the :class:`InsufficientMotion` of compass
+    ``index``; ``samples()``: (t_s, yaw, roll, pitch) of what it was fitted on."""
+    try:
+        return fit()
+    except InsufficientMotion:
+        raise
+    except FitError as exc:
+        raise describe(index, str(exc), *samples()) from exc
