@@ -29,7 +29,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-COMPANION = [sys.executable, "-m", "companion"]
+# `python -m companion`, saying its own CPU time at exit (wall time on a loaded machine is not
+# the replay's alone); the plot's forked child is not counted
+COMPANION = [sys.executable, "-c", (
+    "import atexit, resource, runpy, sys\n"
+    "atexit.register(lambda: sys.stderr.write('CPU_S %.3f\\n' % sum(resource.getrusage("
+    "resource.RUSAGE_SELF)[:2])))\n"
+    "sys.argv[0] = 'companion'\n"
+    "runpy.run_module('companion', run_name='__main__')")]
 SUFFIXES = {".bin", ".tlog", ".log"}
 SLOW_S = 10.0  # the goal: no replay over this
 TIMEOUT_S = 60.0  # a replay still running then is stopped and counted as a timeout
@@ -48,6 +55,7 @@ class Outcome:
     why: str = ""
     traceback: bool = False
     wall_s: float = 0.0
+    cpu_s: float = float("nan")
     compasses: list[dict[str, object]] = field(default_factory=list)
     reference: str = ""
 
@@ -79,7 +87,7 @@ def recognise(path: Path) -> tuple[str, str, bool, bool, str]:
         data = read_log(path)
     except LogError as exc:
         text = str(exc)
-        no_mag = "no magnetometer" in text
+        no_mag = "no magnetometer" in text or "no usable magnetometer" in text
         no_att = "no attitude" in text
         return "", "", not no_mag, not no_att and not no_mag, text
     return data.log_format or data.kind, data.firmware, bool(data.mags), \
@@ -103,10 +111,14 @@ def replay(path: Path, timeout_s: float = TIMEOUT_S) -> Outcome:
         out.wall_s = time.perf_counter() - start
         out.exit_code = proc.returncode
         out.traceback = "Traceback (most recent call last)" in proc.stderr + proc.stdout
+        cpu = re.findall(r"^CPU_S ([\d.]+)$", proc.stderr, re.M)
+        out.cpu_s = float(cpu[-1]) if cpu else float("nan")
         errors = [ln.split(": ", 2)[-1] for ln in proc.stderr.splitlines()
                   if ln.startswith(("companion: error:", "companion: not calibrated:"))]
         out.why = errors[-1] if errors else ""
         out.why = out.why.replace(str(path) + ": ", "")
+        if "no usable magnetometer sample" in out.why:  # a dead sensor: no magnetometer to use
+            out.has_mag = False
         cal = Path(tmp) / "calibration.json"
         if cal.exists():
             _from_json(out, json.loads(cal.read_text()))
@@ -144,7 +156,7 @@ def _num(v: object, fmt: str) -> str:
 
 def table(results: list[Outcome], folder: Path) -> str:
     rows = ["| log | format | firmware | exit | why | compass: predicted error °, residual mG, "
-            "hard iron mG | reference | wall s |", "|---|---|---|---:|---|---|---|---:|"]
+            "hard iron mG | reference | wall s | CPU s |", "|---|---|---|---:|---|---|---|---:|---:|"]
     for r in results:
         comp = "<br>".join(
             f"{c['index']}: {_num(c['predicted_deg'], '.2f')}, {_num(c['residual_mG'], '.1f')}, "
@@ -152,7 +164,8 @@ def table(results: list[Outcome], folder: Path) -> str:
         code = "timeout" if r.exit_code is None else str(r.exit_code)
         rows.append(f"| {_cell(str(Path(r.path).relative_to(folder)), 70)} | {_cell(r.log_format)}"
                     f" | {_cell(r.firmware) or '—'} | {code}{' TRACEBACK' * r.traceback} | "
-                    f"{_cell(r.why)} | {comp} | {r.reference or '—'} | {r.wall_s:.1f} |")
+                    f"{_cell(r.why)} | {comp} | {r.reference or '—'} | {r.wall_s:.1f} | "
+                    f"{r.cpu_s:.1f} |")
     return "\n".join(rows)
 
 
@@ -176,8 +189,9 @@ def summary(results: list[Outcome]) -> tuple[str, bool]:
         f"{len(good)}/{len(usable)} = {100 * share:.0f} % (goal ≥ 90 %)",
         f"- tracebacks: {len(tracebacks)}; exits other than 0/2/3: {len(bad_exit)}; exit 2 with "
         f"magnetometer and attitude data: {len(wrong_2)}",
-        f"- replays over {SLOW_S:.0f} s: {len(slow)}; slowest "
-        f"{max((r.wall_s for r in results), default=0):.1f} s",
+        f"- replays over {SLOW_S:.0f} s of wall time: {len(slow)}; slowest "
+        f"{max((r.wall_s for r in results), default=0):.1f} s wall, "
+        f"{max((r.cpu_s for r in results), default=0):.1f} s CPU",
         "- not calibrated, by reason:",
         *(f"  - {n}× {reason}" for reason, n in reasons.most_common()),
     ]

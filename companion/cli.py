@@ -14,7 +14,7 @@ from companion import __version__
 from companion.ardupilot import ParamError
 from companion.estimation.fit import FitError
 from companion.geomag import GeomagError
-from companion.insufficient import InsufficientMotion
+from companion.insufficient import Insufficient
 from companion.pipeline import Settings
 from companion.sources import LogError
 
@@ -107,9 +107,11 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
                    help="σ of the true-heading reference per sample, for the measured "
                         "declination's error (default 0.1)")
     g.add_argument("--position", type=_position, metavar="LAT,LON",
-                   help="position to use when the log has no GPS fix")
+                   help="position for the field model, instead of the log's GPS (needed when "
+                        "the log has no GPS fix, home or EKF origin)")
     g.add_argument("--date", type=_date, metavar="YYYY-MM-DD",
-                   help="date to use when the log has no clock")
+                   help="date for the field model, instead of the log's clock (needed when the "
+                        "log has none, or it is wrong)")
 
 
 def settings_from(args: argparse.Namespace) -> Settings:
@@ -337,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
 
             return run_demo(DemoConfig(args.scenario, args.speedup, args.seed, args.timeout,
                                        args.out))
-    except InsufficientMotion as exc:  # a fit the motion could not make: named, exit 3
+    except Insufficient as exc:  # a usable log that lacks motion or a position: exit 3
         print(f"companion: not calibrated: {exc}", file=sys.stderr)
         return EXIT_INSUFFICIENT
     except (LogError, ParamError, FitError, GeomagError, UsageError, ValueError) as exc:

@@ -1,4 +1,9 @@
-"""A compass that cannot be fitted from the motion a log has: named, with the motion missing.
+"""What a log lacks to be calibrated, when it is not unusable: exit 3, with what would do.
+
+:class:`Insufficient` is the base the command line turns into exit 3 ("not calibrated"), as a
+log without magnetometer or attitude is exit 2 ("unusable").
+
+A compass that cannot be fitted from the motion a log has is named, with the motion missing.
 
 Copters hovering, planes flying straight and short logs give the motion they give. When a fit
 cannot even be made (too few samples, a yaw-free solve that does not converge), the answer is
@@ -18,12 +23,33 @@ from numpy.typing import NDArray
 
 from companion.estimation.fit import FitError
 from companion.estimation.observability import _missing_motion, heading_span_deg
+from companion.sources import LogError
 
 T = TypeVar("T")
 Array = NDArray[np.float64]
 
 
-class InsufficientMotion(FitError):
+class Insufficient(ValueError):
+    """The log is usable but lacks what a calibration needs; the message says what would do."""
+
+
+class NoPosition(Insufficient, LogError):
+    """No GPS fix and no other position in the log, and none given."""
+
+    def __init__(self) -> None:
+        super().__init__("no position: the log has no GPS fix, home, EKF origin or steady "
+                         "position estimate; give --position LAT,LON")
+
+
+class NoDate(Insufficient, LogError):
+    """No clock in the log (GPS time, SYSTEM_TIME), and no date given."""
+
+    def __init__(self) -> None:
+        super().__init__("no date: the log has no clock (GPS time, SYSTEM_TIME) for the field "
+                         "model; give --date YYYY-MM-DD")
+
+
+class InsufficientMotion(Insufficient, FitError):
     """Compass ``index`` could not be fitted from this motion; ``missing``: what would do."""
 
     def __init__(self, index: int, message: str, missing: tuple[str, ...]) -> None:

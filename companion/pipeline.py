@@ -25,8 +25,8 @@ from companion.estimation.localfield import (ANOMALY_TERMS, FieldAnomaly, Measur
                                              vehicle_model)
 from companion.estimation.yawfree import fit_yaw_free, fit_yaw_free_joint
 from companion.vehicle_params import VehicleOutcome, VehicleWide, choose, vehicle_wide
-from companion.samples import (CompassSamples, ParamTimeline, YawTrack, align, thinned,
-                               with_lag)
+from companion.samples import (CompassSamples, ParamTimeline, YawTrack, align, describe_rates,
+                               thinned, with_lag)
 from companion.sources import LogData, LogError, MagStream
 
 Array = NDArray[np.float64]
@@ -455,6 +455,7 @@ def calibrate(log: LogData, settings: Settings = Settings(),
             return exc
 
     outcomes = per_compass(lagged_or_why, mags)
+    by_index = {m.index: m for m in mags}
     samples = [o for o in outcomes if isinstance(o, CompassSamples)]
     left_out = [f"left out: {o}" for o in outcomes if not isinstance(o, CompassSamples)]
     if not samples:  # nothing to calibrate: the first reason is the answer
@@ -465,5 +466,6 @@ def calibrate(log: LogData, settings: Settings = Settings(),
     said = ([quality.describe_stray(found, stray)] if stray else []) + (
         [quality.describe_missing(missing)] if missing else []) + left_out + [
         quality.describe_firmware(s.index, era) for s in samples
-        if (era := quality.firmware_without(s.index, params))]
+        if (era := quality.firmware_without(s.index, params))] + [
+        note for s in samples if (note := describe_rates(log, s, by_index[s.index]))]
     return replace(cal, warnings=(*said, *cal.warnings)) if said else cal

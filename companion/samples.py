@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion import ardupilot, geomag, quality
+from companion.insufficient import NoDate, NoPosition
 from companion.quality import SampleQuality
 from companion.sources import AttitudeStream, GpsStream, LogData, LogError, MagStream
 
@@ -237,13 +238,19 @@ def gps_fixes(gps: GpsStream) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
 
 
 def position_at(gps: GpsStream, t: Array, boot: NDArray[np.int64],
-                fallback: tuple[float, float] | None) -> Array:
-    """(lat, lon, alt) (N, 3) at the mag times from 3D fixes; held at the ends of the stream."""
+                given: tuple[float, float] | None,
+                fallback: tuple[float, float, str] | None = None) -> Array:
+    """(lat, lon, alt) (N, 3) at the mag times: the position ``given`` (--position) wherever it
+    is, else from 3D fixes (held at the ends of the stream), else the log's ``fallback`` (home,
+    EKF origin or a steady estimate: :attr:`LogData.position`); :class:`NoPosition` (exit 3)
+    with none of them."""
+    if given is not None:
+        return np.tile([given[0], given[1], 0.0], (len(t), 1))
     fix, glitch = gps_fixes(gps)
     fix &= ~glitch
     if not fix.any():
         if fallback is None:
-            raise LogError("no GPS fix in the log: give the position with --position LAT,LON")
+            raise NoPosition()
         return np.tile([fallback[0], fallback[1], 0.0], (len(t), 1))
     vals = np.stack([gps.lat_deg[fix], gps.lon_deg[fix], gps.alt_m[fix]], axis=1)
     keys_src, keys = _keys(gps.boot[fix], gps.t_s[fix]), _keys(boot, t)
@@ -362,16 +369,51 @@ def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
     timeline = ParamTimeline.from_log(log, lambda name: _compass_param(name, mag.index))
     sub = MagStream(mag.index, mag.message, t, boot, mag.field_mG[keep])
     raw = undo_correction(sub, timeline)
-    pos = position_at(log.gps, t, boot, position)
+    pos = position_at(log.gps, t, boot, position, log.position)
     if decimal_year is None:
         if not np.isfinite(log.unix_offset_s):
-            raise LogError("the log has no clock (SYSTEM_TIME, GPS time): give --date YYYY-MM-DD")
+            raise NoDate()
         decimal_year = geomag.decimal_year(float(np.median(t)) + log.unix_offset_s)
     field_ned = geomag.field_ned_mG(pos[:, 0], pos[:, 1], pos[:, 2], decimal_year, field_model)
     return CompassSamples(mag.index, mag.message, t, boot, mag.field_mG[keep], raw,
                           att[keep, 0], att[keep, 1], att[keep, 2], pos[:, 0], pos[:, 1],
                           field_ned, rejected, quality=replace(
                               mq.quality, position_glitches=int(gps_fixes(log.gps)[1].sum())))
+
+
+# what streams at which rate (and the parameter that sets it) when the rate is too low
+STREAM_RATE_PARAMS = {"tlog": {"ATTITUDE": "SRn_EXTRA1", "RAW_IMU": "SRn_RAW_SENS",
+                               "SCALED_IMU2": "SRn_RAW_SENS", "SCALED_IMU3": "SRn_RAW_SENS"},
+                      "bin": {"ATT": "LOG_BITMASK (ATTITUDE_FAST)", "MAG": "LOG_BITMASK (COMPASS)"}}
+GOOD_RATE_HZ = 10.0
+LEFT_OUT_NOTE = 0.05  # of the magnetometer samples: say the sparse attitude above this
+
+
+def rate_hz(t_s: Array) -> float:
+    """Median rate of a stream (Hz; NaN with fewer than two samples)."""
+    d = np.diff(np.asarray(t_s, float))
+    d = d[d > 0]
+    return float(1.0 / np.median(d)) if len(d) else float("nan")
+
+
+def describe_rates(log: LogData, s: CompassSamples, mag: MagStream) -> str | None:
+    """One line when a stream is too slow for the alignment: how many samples the sparse
+    attitude left out, and which stream rate (parameter) would give more."""
+    att_hz, mag_hz = rate_hz(log.attitude.t_s), rate_hz(mag.t_s)
+    gaps = s.rejected.get("attitude_gap", 0)
+    kind = "tlog" if log.kind == "tlog" else "bin"
+    att_name = "ATTITUDE" if kind == "tlog" else "ATT"
+    mag_name = mag.message if kind == "tlog" else "MAG"
+    words = []
+    if gaps > LEFT_OUT_NOTE * len(mag.t_s) and att_hz < GOOD_RATE_HZ:
+        words.append(f"{gaps} of {len(mag.t_s)} samples left out: {att_name} at {att_hz:.1f} Hz "
+                     f"is too sparse to align them within {ALIGN_MAX_ERROR_DEG}° (raise "
+                     f"{STREAM_RATE_PARAMS[kind][att_name]} to {GOOD_RATE_HZ:.0f} Hz or more)")
+    if mag_hz < GOOD_RATE_HZ / 2:
+        words.append(f"{mag_name} at {mag_hz:.1f} Hz gives few samples (raise "
+                     f"{STREAM_RATE_PARAMS[kind].get(mag_name, 'its stream rate')} to "
+                     f"{GOOD_RATE_HZ:.0f} Hz or more)")
+    return f"compass {s.index}: " + "; ".join(words) if words else None
 
 
 # --- live: a bounded, well-spread store of aligned samples ------------------------------------

@@ -83,6 +83,9 @@ class LogData:
     unix_offset_s: float  # unix time = t_s + unix_offset_s (NaN when the log has no clock)
     unix_offset_source: str  # "SYSTEM_TIME", "GPS", "tlog", or "none"
     counts: dict[str, int] = field(default_factory=dict)  # messages read, by type
+    # where the log has no GPS fix: a fixed position from another record (home, the EKF's
+    # origin, its estimate; companion.sources._streams.POSITION_SOURCES), else None
+    position: "tuple[float, float, str] | None" = None  # lat_deg, lon_deg, source message
     log_format: str = ""  # what was recognised, e.g. "DataFlash .bin, TimeMS era (before 3.3)"
     firmware: str = ""  # the vehicle's own words where the log has them ("ArduCopter V3.2.1")
 

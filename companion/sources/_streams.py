@@ -13,6 +13,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 from companion import frames
 from companion.sources import Array, AttitudeStream, GpsStream, IntArray, MagStream
@@ -105,6 +106,38 @@ def unix_offset_s(rows: Sequence[OffsetRow] | Array) -> float:
     boots, n = np.unique(a[:, 0], return_counts=True)
     best = boots[np.argmax(n)]
     return float(np.median(a[a[:, 0] == best, 1]))
+
+
+# records that give a position without a GPS fix, most trusted first: the home and the EKF's
+# origin (set once, from GPS or by the ground station), then the EKF's own estimate, which
+# without GPS is dead reckoning from anywhere (0, 0 included): taken only when it holds still
+POSITION_ORIGINS = ("HOME_POSITION", "ORGN", "GPS_GLOBAL_ORIGIN")
+POSITION_ESTIMATES = ("GLOBAL_POSITION_INT", "POS", "AHRS2", "AHR2", "AHRS3")
+POSITION_SOURCES = (*POSITION_ORIGINS, *POSITION_ESTIMATES)
+STEADY_SPREAD_DEG = 0.1  # an estimate whose records span more is drifting, not a position
+STEADY_MIN_RECORDS = 10
+
+
+def _on_globe(lat: Array, lon: Array) -> NDArray[np.bool_]:
+    ok = np.isfinite(lat) & np.isfinite(lon) & (np.abs(lat) <= 90) & (np.abs(lon) <= 180)
+    return ok & ((lat != 0) | (lon != 0))
+
+
+def fallback_position(found: dict[str, tuple[Array, Array]]) -> tuple[float, float, str] | None:
+    """A fixed position from the records that give one (source message -> lat_deg, lon_deg in
+    file order): the first of an origin's, else the median of an estimate's that stays within
+    STEADY_SPREAD_DEG; the most trusted source first (:data:`POSITION_SOURCES`)."""
+    for source in POSITION_SOURCES:
+        if source not in found:
+            continue
+        lat, lon = (np.asarray(a, np.float64) for a in found[source])
+        ok = _on_globe(lat, lon)
+        lat, lon = lat[ok], lon[ok]
+        if source in POSITION_ORIGINS and len(lat):
+            return float(lat[0]), float(lon[0]), source
+        if len(lat) >= STEADY_MIN_RECORDS and max(np.ptp(lat), np.ptp(lon)) <= STEADY_SPREAD_DEG:
+            return float(np.median(lat)), float(np.median(lon)), source
+    return None
 
 
 def describe(exc: BaseException) -> str:

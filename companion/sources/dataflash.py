@@ -44,6 +44,8 @@ import re
 from collections import Counter
 from typing import Any
 
+import numpy as np
+
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink, as everywhere in the project
 
 from pymavlink import DFReader
@@ -57,7 +59,8 @@ HEAD = b"\xa3\x95"
 OLD_MAG_INDEX = {"MAG": 1, "MAG2": 2, "MAG3": 3}  # names before the I field
 MAG_MESSAGES = tuple(OLD_MAG_INDEX)
 ATTITUDE_MESSAGES = ("ATT",)
-MESSAGES = [*MAG_MESSAGES, "ATT", "GPS", "PARM", "MSG"]
+POSITION_MESSAGES = ("ORGN", "POS", "AHR2")  # Lat, Lng (deg): where there is no GPS fix
+MESSAGES = [*MAG_MESSAGES, "ATT", "GPS", "PARM", "MSG", *POSITION_MESSAGES]
 FIRMWARE = re.compile(r"\b(Ardu\w+|APM:\w+|ArduSub)\s+V?\d+\.\d+(\.\d+)?\S*")
 TEXT_HEAD = b"FMT,"  # a text dump's first FMT line (after a preamble of a few short lines)
 TEXT_PREAMBLE_BYTES = 512
@@ -149,6 +152,7 @@ class _Collector:
         self.firmware = ""
         self.time_column = ""
         self.untimed: set[str] = set()
+        self.positions: dict[str, list[tuple[float, float]]] = {}
         self.clock = st.BootClock()
         self.counts: Counter[str] = Counter()
         self.mag: dict[int, list[st.MagRow]] = {}
@@ -161,6 +165,9 @@ class _Collector:
         mtype = msg.get_type()
         if mtype == "MSG":
             self.firmware = self.firmware or firmware_of(getattr(msg, "Message", ""))
+            return
+        if mtype in POSITION_MESSAGES:  # not counted, no clock: only a fallback position
+            self.positions.setdefault(mtype, []).append((msg.Lat, msg.Lng))
             return
         self.counts[mtype] += 1
         t = time_s(msg)
@@ -211,6 +218,8 @@ class _Collector:
             param_events=tuple(self.params),
             unix_offset_s=offset, unix_offset_source="GPS" if self.gps_unix else "none",
             counts=dict(self.counts),
+            position=st.fallback_position({k: tuple(np.array(v, np.float64).reshape(-1, 2).T)
+                                           for k, v in self.positions.items()}),
             log_format=log_format(self.container, self.time_column), firmware=self.firmware,
         )
 

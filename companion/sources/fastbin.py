@@ -85,6 +85,7 @@ COLUMNS = {
             "GMS?": "int", "Week?": "int"},
     "PARM": {**_TIME, "Name": "str", "Value": "num"},
     "MSG": {"Message": "str"},
+    **{m: {"Lat": "num", "Lng": "num"} for m in dataflash.POSITION_MESSAGES},
 }
 
 
@@ -343,7 +344,9 @@ def log_data(raw: bytes, name: str, *, resync: bool = False) -> LogData:
                        "(no FMT records)")
 
     firmware = _firmware(data, fmts, name_to_id, pos, mtype)
-    ids = sorted({name_to_id[m] for m in dataflash.MESSAGES if m in name_to_id and m != "MSG"})
+    positions = _positions(data, fmts, name_to_id, pos, mtype)
+    aside = {"MSG", *dataflash.POSITION_MESSAGES}  # not on the clock, not counted
+    ids = sorted({name_to_id[m] for m in dataflash.MESSAGES if m in name_to_id and m not in aside})
     sel = np.flatnonzero(np.isin(mtype, ids))
     if len(sel):
         flen = np.zeros(256, np.int64)
@@ -447,8 +450,26 @@ def log_data(raw: bytes, name: str, *, resync: bool = False) -> LogData:
         param_events=tuple(e for _, e in events),
         unix_offset_s=st.unix_offset_s(offsets), unix_offset_source="GPS" if len(offsets)
         else "none",
-        counts=counts, log_format=dataflash.log_format(".bin", time_col), firmware=firmware,
+        counts=counts, position=positions,
+        log_format=dataflash.log_format(".bin", time_col), firmware=firmware,
     )
+
+
+def _positions(data: Bytes, fmts: dict[int, Any], name_to_id: dict[str, int], pos: IntArray,
+               mtype: IntArray) -> tuple[float, float, str] | None:
+    """The fallback position of a log without GPS fix, from ORGN/POS/AHR2, as DFReader's path
+    (:func:`_streams.fallback_position`)."""
+    found: dict[str, tuple[Array, Array]] = {}
+    for name in dataflash.POSITION_MESSAGES:
+        t = name_to_id.get(name)
+        if t is None:
+            continue
+        ofs = pos[mtype == t]
+        ofs = ofs[ofs + fmts[t].len <= data.size]
+        if len(ofs):
+            r = _Records(data, fmts[t], ofs)
+            found[name] = (r.value("Lat"), r.value("Lng"))
+    return st.fallback_position(found)
 
 
 MSG_SCAN = 200  # MSG records looked at for the firmware's name (it is among the first)

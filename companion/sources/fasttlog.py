@@ -476,4 +476,7 @@ def _rows_to_log_data(p: dict[str, _Packets], record_s: Array, name: str) -> Log
     return tlog.log_data(name, mag=mag, attitude=attitude, gps=gps,
                          global_position=global_position, params=params,
                          system_time=system_time, gps_unix=gps_unix, record_time=record_time,
-                         counts=counts)
+                         counts=counts, positions={
+                             m: (p[m].fields[la].astype(f64) * 1e-7, p[m].fields[lo].astype(f64)
+                                 * 1e-7) for m, (la, lo) in tlog.POSITION_FIELDS.items()
+                             if len(p[m].index)})

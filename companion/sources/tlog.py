@@ -40,6 +40,7 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: decode MAVLink 2 packets too
 
+import numpy as np
 from pymavlink import mavutil
 
 from companion.sources import Array, LogData, LogError, ParamEvent
@@ -50,8 +51,13 @@ logger = logging.getLogger(__name__)
 DIALECT = "ardupilotmega"
 MAG_MESSAGES = {"RAW_IMU": 1, "SCALED_IMU2": 2, "SCALED_IMU3": 3}  # -> compass number
 ATTITUDE_MESSAGES = ("ATTITUDE",)
+# a position where there is no GPS fix (message -> its latitude, longitude fields, degE7)
+POSITION_FIELDS = {"HOME_POSITION": ("latitude", "longitude"),
+                   "GPS_GLOBAL_ORIGIN": ("latitude", "longitude"),
+                   "GLOBAL_POSITION_INT": ("lat", "lon"), "AHRS2": ("lat", "lng"),
+                   "AHRS3": ("lat", "lng")}
 MESSAGES = [*MAG_MESSAGES, "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "SYSTEM_TIME",
-            "PARAM_VALUE", "HEARTBEAT"]
+            "PARAM_VALUE", "HEARTBEAT", "HOME_POSITION", "GPS_GLOBAL_ORIGIN", "AHRS2", "AHRS3"]
 
 MAV_AUTOPILOT_INVALID = 8
 MAV_COMP_ID_AUTOPILOT1 = 1
@@ -157,6 +163,7 @@ class _Collector:
         self.system_time: list[st.OffsetRow] = []
         self.gps_unix: list[st.OffsetRow] = []
         self.record_time: list[st.OffsetRow] = []
+        self.positions: dict[str, list[tuple[float, float]]] = {}
         self.handlers: dict[str, Callable[[Message], None]] = {
             "RAW_IMU": self._raw_imu, "SCALED_IMU2": self._scaled_imu,
             "SCALED_IMU3": self._scaled_imu, "ATTITUDE": self._attitude,
@@ -172,6 +179,10 @@ class _Collector:
         handler = self.handlers.get(mtype)
         if handler is not None:
             handler(msg)
+        if mtype in POSITION_FIELDS:
+            lat, lon = POSITION_FIELDS[mtype]
+            self.positions.setdefault(mtype, []).append((getattr(msg, lat) * 1e-7,
+                                                         getattr(msg, lon) * 1e-7))
 
     def _tick(self, msg: Message, t_s: float) -> int:
         boot = self.clock.tick(t_s)
@@ -229,7 +240,9 @@ class _Collector:
         return log_data(path, mag=self.mag, attitude=self.attitude, gps=self.gps,
                         global_position=self.global_position, params=self.params,
                         system_time=self.system_time, gps_unix=self.gps_unix,
-                        record_time=self.record_time, counts=self.counts)
+                        record_time=self.record_time, counts=self.counts,
+                        positions={k: tuple(np.array(v, np.float64).reshape(-1, 2).T)
+                                   for k, v in self.positions.items()})
 
 
 def log_data(path: str, *, mag: Mapping[str, Sequence[st.MagRow] | Array],
@@ -237,10 +250,12 @@ def log_data(path: str, *, mag: Mapping[str, Sequence[st.MagRow] | Array],
              global_position: Sequence[st.GpsRow] | Array, params: Sequence[ParamEvent],
              system_time: Sequence[st.OffsetRow] | Array,
              gps_unix: Sequence[st.OffsetRow] | Array,
-             record_time: Sequence[st.OffsetRow] | Array, counts: Mapping[str, int]) -> LogData:
+             record_time: Sequence[st.OffsetRow] | Array, counts: Mapping[str, int],
+             positions: Mapping[str, tuple[Array, Array]] | None = None) -> LogData:
     """:class:`LogData` from a tlog's rows, shared by this reader and
     :mod:`companion.sources.fasttlog`: rows are lists of tuples or N×width float arrays, in
-    file order (``mag`` keyed by message name, rows as :data:`_streams.MagRow`, ...)."""
+    file order (``mag`` keyed by message name, rows as :data:`_streams.MagRow`, ...);
+    ``positions``: latitudes and longitudes (deg) of the :data:`POSITION_FIELDS` messages."""
     mags = (st.mag_stream(index, name, mag.get(name, ())) for name, index in MAG_MESSAGES.items())
     offset, offset_source = math.nan, "none"
     for rows, source in ((system_time, "SYSTEM_TIME"), (gps_unix, "GPS"), (record_time, "tlog")):
@@ -254,7 +269,8 @@ def log_data(path: str, *, mag: Mapping[str, Sequence[st.MagRow] | Array],
         gps=st.gps_stream(gps if len(gps) else global_position),
         param_events=tuple(params),
         unix_offset_s=offset, unix_offset_source=offset_source,
-        counts=dict(counts),
+        counts=dict(counts), position=st.fallback_position(dict(positions or {})),
+        log_format="MAVLink telemetry log (.tlog)",
     )
 
 
