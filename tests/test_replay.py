@@ -242,30 +242,9 @@ def test_round_trip_through_the_simulator(runs, tmp_path):
 
 def write_bin_like(log, path):
     """The same session as a DataFlash .bin (MAG, ATT, GPS, PARM as AP_Logger writes them)."""
-    from helpers.dataflash import ATT, GPS, MAG, PARM, DataFlashWriter, gps_week_ms
+    from helpers.dataflash import write_like
 
-    records = []
-    t0 = min(log.attitude.t_s)
-    for e in log.param_events:
-        records.append((max(t0 - 0.01, 0.0), "PARM", {"Name": e.name, "Value": e.value,
-                                                     "Default": 0.0}))
-    for m in log.mags:
-        for t, (x, y, z) in zip(m.t_s, m.field_mG):
-            records.append((t, "MAG", {"I": m.index - 1, "MagX": x, "MagY": y, "MagZ": z,
-                                       "Health": 1}))
-    a = log.attitude
-    for t, r, p, y in zip(a.t_s, a.roll_rad, a.pitch_rad, a.yaw_rad):
-        records.append((t, "ATT", {"Roll": np.degrees(r), "Pitch": np.degrees(p),
-                                   "Yaw": np.degrees(y) % 360.0}))
-    g = log.gps
-    for t, lat, lon, alt in zip(g.t_s, g.lat_deg, g.lon_deg, g.alt_m):
-        week, week_ms = gps_week_ms(t + log.unix_offset_s)
-        records.append((t, "GPS", {"I": 0, "Status": 3, "GMS": week_ms, "GWk": week,
-                                   "NSats": 12, "Lat": lat, "Lng": lon, "Alt": alt}))
-    records.sort(key=lambda rec: rec[0])
-    with DataFlashWriter(path, (PARM, GPS, MAG, ATT)) as w:
-        for t, name, values in records:
-            w.write(name, TimeUS=int(round(t * 1e6)), **values)
+    write_like(log, path)
 
 
 def test_dataflash_log_calibrates_like_the_tlog(runs, tmp_path):

@@ -9,7 +9,8 @@ libraries/AP_GPS/LogStructure.h). Values are given in the units a reader sees af
 format's scaling (degrees for 'c'/'C' centidegrees, degrees for 'L', metres for 'e' cm).
 
 ``write_ship_bin`` writes a small boat session and returns what it wrote, as a reader should
-give it back.
+give it back. ``write_like`` writes a LogData's session (a simulator log's, with its truth) in
+either era of DataFlash (TimeUS from ArduPilot 3.3, TimeMS before), binary or as a text dump.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import BinaryIO, Self
+from typing import Any, BinaryIO, Self
 
 import numpy as np
 
@@ -232,3 +233,109 @@ def write_ship_bin(
             if k == param_change_at:
                 param(t_us + 700, "COMPASS_OFS_X", 20.25)
     return truth
+
+
+# --- the TimeMS era (ArduPilot before 3.3: ArduCopter 3.1/3.2 DataFlash.h) and text dumps -----
+# boot clock in ms (TimeMS); GPS's TimeMS is the GPS time of week and T the boot clock in ms;
+# PARM has no time; no UNIT/MULT/FMTU records
+PARM_MS = Format(129, "PARM", "Nf", "Name,Value")
+GPS_MS = Format(130, "GPS", "BIHBcLLeeEefI",
+                "Status,TimeMS,Week,NSats,HDop,Lat,Lng,RelAlt,Alt,Spd,GCrs,VZ,T")
+_MAG_MS_COLUMNS = "TimeMS,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOfsX,MOfsY,MOfsZ"
+MAGS_MS = tuple(Format(t, n, "Ihhhhhhhhh", _MAG_MS_COLUMNS)
+                for t, n in ((15, "MAG"), (27, "MAG2"), (28, "MAG3")))
+ATT_MS = Format(1, "ATT", "IccccCCCC",
+                "TimeMS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw")
+ORGN = Format(100, "ORGN", "QBLLe", "TimeUS,Type,Lat,Lng,Alt", "s#DUm", "F-GGB")
+TIMEMS_FORMATS = (PARM_MS, GPS_MS, *MAGS_MS, ATT_MS)
+
+
+class TextDumpWriter:
+    """A text DataFlash dump as Mission Planner or a terminal download writes it: a preamble,
+    ``FMT, type, length, NAME, format, columns`` lines, then ``NAME, v1, v2, ...`` with values
+    as a reader shows them (scaled formats already scaled)."""
+
+    def __init__(self, path: str | os.PathLike[str], formats: Iterable[Format],
+                 preamble: str = "ArduCopter V3.1.5 (3c57e771)\nFree RAM: 1044\nAPM 2\n") -> None:
+        self.path = Path(path)
+        self._file = self.path.open("w", newline="\r\n")
+        self._file.write("\n1\n\n" + preamble)
+        self.formats = {f.name: f for f in (FMT, *formats)}
+        for f in self.formats.values():
+            self._file.write(f"FMT, {f.type}, {f.length}, {f.name}, {f.format}, {f.columns}\n")
+
+    def write(self, name: str, **values: float | str) -> None:
+        f = self.formats[name]
+        cells = []
+        for c, col in zip(f.format, f.columns.split(","), strict=True):
+            v = values.get(col, "" if c in "nNZ" else 0)
+            if c in "nNZ":
+                cells.append(str(v))
+            elif c in "fd":
+                cells.append(f"{float(v):.7g}")
+            elif c in SCALE:
+                cells.append(f"{round(float(v) * SCALE[c]) / SCALE[c]:.{len(str(SCALE[c])) - 1}f}")
+            else:
+                cells.append(str(int(v)))
+        self._file.write(", ".join([name, *cells]) + "\n")
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def write_like(log: Any, path: str | os.PathLike[str], *, era: str = "TimeUS",
+               text: bool = False, gps: bool = True,
+               origin: tuple[float, float] | None = None) -> None:
+    """A LogData's session as a DataFlash log of ``era`` ("TimeUS": ArduPilot 3.3 and later;
+    "TimeMS": before), binary or (``text``) a text dump; ``gps``: write the GPS records;
+    ``origin``: an ORGN record (TimeUS era) with this EKF origin."""
+    old = era == "TimeMS"
+    records: list[tuple[float, str, dict[str, Any]]] = []
+    t0 = min(log.attitude.t_s)
+    for e in log.param_events:
+        v = {"Name": e.name, "Value": e.value} if old else {"Name": e.name, "Value": e.value,
+                                                            "Default": 0.0}
+        records.append((max(t0 - 0.01, 0.0), "PARM", v))
+    for m in log.mags:
+        for t, (x, y, z) in zip(m.t_s, m.field_mG):
+            if old:
+                records.append((t, MAGS_MS[m.index - 1].name, {"MagX": x, "MagY": y, "MagZ": z}))
+            else:
+                records.append((t, "MAG", {"I": m.index - 1, "MagX": x, "MagY": y, "MagZ": z,
+                                           "Health": 1}))
+    a = log.attitude
+    for t, r, p, y in zip(a.t_s, a.roll_rad, a.pitch_rad, a.yaw_rad):
+        records.append((t, "ATT", {"Roll": np.degrees(r), "Pitch": np.degrees(p),
+                                   "Yaw": np.degrees(y) % 360.0}))
+    g = log.gps
+    for t, lat, lon, alt in zip(g.t_s, g.lat_deg, g.lon_deg, g.alt_m) if gps else ():
+        week, week_ms = gps_week_ms(t + log.unix_offset_s)
+        if old:
+            records.append((t, "GPS", {"Status": 3, "TimeMS": week_ms, "Week": week,
+                                       "NSats": 12, "Lat": lat, "Lng": lon, "Alt": alt,
+                                       "T": int(round(t * 1e3))}))
+        else:
+            records.append((t, "GPS", {"I": 0, "Status": 3, "GMS": week_ms, "GWk": week,
+                                       "NSats": 12, "Lat": lat, "Lng": lon, "Alt": alt}))
+    if origin is not None:
+        records.append((t0, "ORGN", {"Type": 0, "Lat": origin[0], "Lng": origin[1]}))
+    records.sort(key=lambda rec: rec[0])
+    formats = TIMEMS_FORMATS if old else (PARM, GPS, MAG, ATT, ORGN)
+    writer: Any = TextDumpWriter(path, formats) if text else DataFlashWriter(
+        path, formats, units=not old)
+    with writer as w:
+        for t, name, values in records:
+            if name == "PARM" and old:
+                w.write(name, **values)
+            elif old:
+                w.write(name, **({"TimeMS": int(round(t * 1e3))} if name != "GPS" else {}),
+                        **values)
+            else:
+                w.write(name, TimeUS=int(round(t * 1e6)), **values)
