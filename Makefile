@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench clean real-logs
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,3 +22,8 @@ bench: $(BIN)/.installed
 
 clean:
 	rm -rf $(VENV) .pytest_cache
+
+# companion replay over the shared corpus of real logs (issue 13): benchmarks/real_logs_results.md
+REAL_LOGS ?= ../shared/real-logs
+real-logs: $(BIN)/.installed
+	$(BIN)/python benchmarks/real_logs.py $(REAL_LOGS) --out benchmarks/real_logs_results.md

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import json
+import multiprocessing
 import os
 import re
 import subprocess
@@ -109,20 +110,67 @@ def replay(path: Path, timeout_s: float = TIMEOUT_S) -> Outcome:
             out.why = f"timed out after {timeout_s:.0f} s"
             return out
         out.wall_s = time.perf_counter() - start
-        out.exit_code = proc.returncode
-        out.traceback = "Traceback (most recent call last)" in proc.stderr + proc.stdout
         cpu = re.findall(r"^CPU_S ([\d.]+)$", proc.stderr, re.M)
         out.cpu_s = float(cpu[-1]) if cpu else float("nan")
-        errors = [ln.split(": ", 2)[-1] for ln in proc.stderr.splitlines()
-                  if ln.startswith(("companion: error:", "companion: not calibrated:"))]
-        out.why = errors[-1] if errors else ""
-        out.why = out.why.replace(str(path) + ": ", "")
-        if "no usable magnetometer sample" in out.why:  # a dead sensor: no magnetometer to use
-            out.has_mag = False
-        cal = Path(tmp) / "calibration.json"
-        if cal.exists():
-            _from_json(out, json.loads(cal.read_text()))
+        _finish(out, path, proc.returncode, proc.stdout, proc.stderr, Path(tmp))
     return out
+
+
+class _Timeout(BaseException):
+    """Raised by the alarm in an in-process replay (not an Exception: nothing catches it)."""
+
+
+def replay_in_process(path: Path, timeout_s: float = TIMEOUT_S) -> Outcome:
+    """The same, by ``companion.cli.main`` in this process (a worker: the imports are paid once
+    per worker, not per log); a traceback is an exception that leaves ``main``."""
+    import contextlib
+    import io
+    import signal
+    import traceback
+
+    from companion import cli
+
+    out = Outcome(str(path))
+    out.log_format, out.firmware, out.has_mag, out.has_attitude, _ = recognise(path)
+
+    def alarm(signum: int, frame: object) -> None:
+        raise _Timeout()
+
+    with tempfile.TemporaryDirectory(prefix="real-log-") as tmp:
+        stdout, stderr = io.StringIO(), io.StringIO()
+        old = signal.signal(signal.SIGALRM, alarm)
+        signal.setitimer(signal.ITIMER_REAL, timeout_s)
+        start, cpu0 = time.perf_counter(), time.process_time()
+        code: int | None = None
+        try:
+            with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+                code = cli.main(["replay", str(path), "--out", tmp])
+        except _Timeout:
+            out.why = f"timed out after {timeout_s:.0f} s"
+        except BaseException:  # noqa: BLE001 - what the user would see as a traceback
+            stderr.write(traceback.format_exc())
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, old)
+        out.wall_s, out.cpu_s = time.perf_counter() - start, time.process_time() - cpu0
+        if out.why:
+            return out
+        _finish(out, path, code, stdout.getvalue(), stderr.getvalue(), Path(tmp))
+    return out
+
+
+def _finish(out: Outcome, path: Path, code: int | None, stdout: str, stderr: str,
+            folder: Path) -> None:
+    out.exit_code = code
+    out.traceback = "Traceback (most recent call last)" in stderr + stdout
+    errors = [ln.split(": ", 2)[-1] for ln in stderr.splitlines()
+              if ln.startswith(("companion: error:", "companion: not calibrated:"))]
+    out.why = (errors[-1] if errors else "").replace(str(path) + ": ", "")
+    if "no usable magnetometer sample" in out.why:  # a dead sensor: no magnetometer to use
+        out.has_mag = False
+    cal = folder / "calibration.json"
+    if cal.exists():
+        _from_json(out, json.loads(cal.read_text()))
 
 
 def _from_json(out: Outcome, cal: dict) -> None:
@@ -206,8 +254,15 @@ def _reason(r: Outcome) -> str:
     return f"exit {'timeout' if r.exit_code is None else r.exit_code}: {_cell(why, 140)}"
 
 
-def run(folder: Path, workers: int = WORKERS, timeout_s: float = TIMEOUT_S) -> list[Outcome]:
+def run(folder: Path, workers: int = WORKERS, timeout_s: float = TIMEOUT_S,
+        in_process: bool = True) -> list[Outcome]:
+    """Every log of ``folder``, ``workers`` at a time: in worker processes (``in_process``) or
+    as `companion replay` subprocesses, as a user runs it (slower: the imports every time)."""
     logs = logs_in(folder)
+    if in_process:
+        ctx = multiprocessing.get_context("fork")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            return list(pool.map(replay_in_process, logs, [timeout_s] * len(logs)))
     with concurrent.futures.ThreadPoolExecutor(workers) as pool:
         return list(pool.map(lambda p: replay(p, timeout_s), logs))
 
@@ -218,14 +273,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="write the table and summary (markdown) here")
     p.add_argument("--workers", type=int, default=WORKERS)
     p.add_argument("--timeout-s", type=float, default=TIMEOUT_S)
+    p.add_argument("--subprocess", action="store_true",
+                   help="each replay as a `companion replay` subprocess (imports included)")
     args = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     start = time.perf_counter()
-    results = run(args.folder.resolve(), args.workers, args.timeout_s)
+    results = run(args.folder.resolve(), args.workers, args.timeout_s, not args.subprocess)
     text, ok = summary(results)
     doc = (f"# companion replay over {args.folder} ({len(results)} logs, "
            f"{time.perf_counter() - start:.0f} s with {args.workers} workers)\n\n"
-           f"Command: `.venv/bin/python benchmarks/real_logs.py {args.folder}`\n\n"
+           f"Command: `.venv/bin/python benchmarks/real_logs.py {args.folder}"
+           f"{' --subprocess' * args.subprocess}` (machine load at the end: "
+           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)\n\n"
            f"## Summary\n\n{text}\n\n## Per log\n\n{table(results, args.folder.resolve())}\n")
     if args.out:
         args.out.write_text(doc)
