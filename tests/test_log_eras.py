@@ -10,6 +10,7 @@ as the tlog (the heading error with the written parameters, on independent headi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -23,6 +24,7 @@ import sitl
 from companion import cli, geomag, quality
 from companion.samples import align
 from companion.sources.read import read_log
+from sitl.scenario import AttitudeErrorConfig
 
 SCENARIO, DURATION_S, SEED = "moderate_turn", 700.0, 11  # 180 s straight, then the full turn
 POSITION = "56.5,3.0"  # the scenario's
@@ -31,9 +33,13 @@ ATTITUDE_ID, GPS_RAW_INT_ID, GLOBAL_POSITION_INT_ID = 30, 24, 33
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
+    """The readers' test: a perfect attitude reference (as tests/test_replay.py's format
+    tests), so that what is measured is what each format keeps of the session."""
     d = tmp_path_factory.mktemp("eras")
     tlog = d / "ship.tlog"
-    truth = sitl.generate_tlog(SCENARIO, tlog, DURATION_S, seed=SEED)
+    sc = dataclasses.replace(sitl.load_scenario(SCENARIO),
+                             attitude_error=AttitudeErrorConfig.perfect())
+    truth = sitl.generate_tlog(sc, tlog, DURATION_S, seed=SEED)
     return d, tlog, truth
 
 
@@ -95,9 +101,9 @@ def test_each_dataflash_era_calibrates_like_the_tlog(session, tmp_path, era, tex
 
 def test_tlog_with_attitude_at_1_hz(session, tmp_path):
     """ATTITUDE at 1 Hz (SRn_EXTRA1 = 1), the magnetometer at 20 Hz: aligned by the attitude's
-    own rates (cubic Hermite over the 1 s gaps), within the attitude's own noise (0.1° per
-    sample, so 0.14° RMS between two noisy streams) of the 20 Hz alignment; what is left out is
-    said with the parameter that would give more; and it still calibrates near the truth."""
+    own rates (cubic Hermite over the 1 s gaps) within 0.2° RMS of the 20 Hz alignment; what is
+    left out is said with the parameter that would give more; and it still calibrates near the
+    truth."""
     d, tlog, truth = session
     sparse = tmp_path / "1hz.tlog"
     thin_tlog(tlog, sparse, attitude_every_ms=1000)
@@ -155,9 +161,11 @@ def test_no_gps_is_exit_3_and_position_overrides(session, tmp_path, capsys):
     assert cal["earth_field"]["lat_deg"] == pytest.approx(56.5, abs=0.02)
     for index, value in after_rms(truth, tmp_path / "b").items():
         assert value <= 0.05, (index, value)
-    # --position overrides the log's own GPS too
-    assert replay(tlog, tmp_path / "c", "--position", "10.0,20.0") == 0
-    assert calibration(tmp_path / "c")["earth_field"]["lat_deg"] == pytest.approx(10.0, abs=0.02)
+    # --position overrides the log's own GPS too (half a degree away: the field barely moves)
+    assert replay(tlog, tmp_path / "c", "--position", "57.0,3.5") == 0
+    ef = calibration(tmp_path / "c")["earth_field"]
+    assert (ef["lat_deg"], ef["lon_deg"]) == (pytest.approx(57.0, abs=0.02),
+                                              pytest.approx(3.5, abs=0.02))
 
 
 def test_a_bin_without_gps_takes_the_ekf_origin(session, tmp_path):

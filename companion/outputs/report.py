@@ -8,6 +8,7 @@ import json
 import math
 import os
 import pickle
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -449,6 +450,8 @@ class PlotChild:
     def __exit__(self, *exc_info: object) -> None:
         if self._job_fd >= 0:
             self._send(None)  # nothing to draw: the child leaves
+            if self._pid:  # at once, not after its matplotlib import (seconds on a busy CPU)
+                os.kill(self._pid, signal.SIGKILL)
         if self._why_fd >= 0:
             os.close(self._why_fd)
         if self._pid:
