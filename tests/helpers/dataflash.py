@@ -327,7 +327,7 @@ def write_like(log: Any, path: str | os.PathLike[str], *, era: str = "TimeUS",
     if origin is not None:
         records.append((t0, "ORGN", {"Type": 0, "Lat": origin[0], "Lng": origin[1]}))
     records.sort(key=lambda rec: rec[0])
-    formats = TIMEMS_FORMATS if old else (PARM, GPS, MAG, ATT, ORGN)
+    formats = TIMEMS_FORMATS if old else (PARM, GPS, MAG, ATT) + ((ORGN,) if origin else ())
     writer: Any = TextDumpWriter(path, formats) if text else DataFlashWriter(
         path, formats, units=not old)
     with writer as w:
