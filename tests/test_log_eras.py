@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers.dataflash import write_like, write_ship_bin
+from helpers.dataflash import write_like
 from test_quality import records
 from test_replay import after_rms
 
