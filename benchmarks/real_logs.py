@@ -82,15 +82,12 @@ def logs_in(folder: Path) -> list[Path]:
 def recognise(path: Path) -> tuple[str, str, bool, bool, str]:
     """(format, firmware, has magnetometer, has attitude, reader error) as the reader sees it."""
     from companion.sources import LogError
-    from companion.sources.read import read_log
+    from companion.sources.read import read_streams
 
     try:
-        data = read_log(path)
+        data = read_streams(path)
     except LogError as exc:
-        text = str(exc)
-        no_mag = "no magnetometer" in text or "no usable magnetometer" in text
-        no_att = "no attitude" in text
-        return "", "", not no_mag, not no_att and not no_mag, text
+        return "", "", False, False, str(exc)
     return data.log_format or data.kind, data.firmware, bool(data.mags), \
         len(data.attitude.t_s) > 0, ""
 

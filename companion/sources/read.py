@@ -40,6 +40,13 @@ def read_log(path: str | os.PathLike[str], *, reader: str = "fast") -> LogData:
     """Read a tlog or a DataFlash .bin; LogError (one line, starting with the path) otherwise.
 
     ``reader`` picks the reader: "fast" (numpy) or "pymavlink" (the reference)."""
+    data = read_streams(path, reader=reader)
+    require_streams(data)
+    return data
+
+
+def read_streams(path: str | os.PathLike[str], *, reader: str = "fast") -> LogData:
+    """:func:`read_log` without its demand for a compass and attitude (streams may be empty)."""
     if reader not in TLOG_READERS:
         raise ValueError(f"unknown tlog reader {reader!r} (expected one of "
                          f"{', '.join(TLOG_READERS)})")
@@ -49,9 +56,7 @@ def read_log(path: str | os.PathLike[str], *, reader: str = "fast") -> LogData:
     if kind is None:
         raise LogError(f"{p}: not a MAVLink telemetry log or DataFlash log")
     read = {"tlog": TLOG_READERS, "bin": BIN_READERS, "text": TEXT_READERS}[kind][reader]
-    data = read(str(p))
-    require_streams(data)
-    return data
+    return read(str(p))
 
 
 def log_kind(head: bytes, suffix: str = "") -> str | None:
