@@ -430,7 +430,7 @@ def calibrate(log: LogData, settings: Settings = Settings(),
     def aligned(mag: MagStream, lag_s: float) -> CompassSamples:
         return align(log, mag, max_gap_s=settings.max_gap_s, position=settings.position,
                      decimal_year=settings.decimal_year, field_model=settings.field_model,
-                     yaw_track=track, lag_s=lag_s)
+                     yaw_track=track, lag_s=lag_s, sparse=True)
 
     def lagged(mag: MagStream) -> CompassSamples:
         if settings.lag_s is not None:
@@ -443,8 +443,8 @@ def calibrate(log: LogData, settings: Settings = Settings(),
             if abs(step.lag_s) < max(2.0 * step.sigma_s, LAG_MIN_S):
                 break
             lag = LagEstimate(lag.lag_s + step.lag_s, step.sigma_s, step.samples)
-            s = with_lag(log, few, lag.lag_s, settings.max_gap_s, track)
-        return replace(with_lag(log, s0, lag.lag_s, settings.max_gap_s, track)
+            s = with_lag(log, few, lag.lag_s, settings.max_gap_s, track, True)
+        return replace(with_lag(log, s0, lag.lag_s, settings.max_gap_s, track, True)
                        if lag.lag_s else s0, lag=lag)
 
     def lagged_or_why(mag: MagStream) -> CompassSamples | LogError | FitError:

@@ -135,7 +135,9 @@ def euler_rates(rpy_rad: Array, pqr_rad_s: Array) -> Array:
                      qr / np.cos(theta)], axis=1)
 
 
-# Alignment of a sparse attitude stream (telemetry at 1-4 Hz): a magnetometer sample between two
+# Alignment of a sparse attitude stream (telemetry at 1-4 Hz, its median step longer than
+# ``max_gap_s``; a dense stream's occasional gaps stay left out, as a link loss or a reboot
+# makes them): a magnetometer sample between two
 # attitude samples further apart than the gap always taken (``max_gap_s``) is still aligned when
 # the interpolation's estimated error is at most ALIGN_MAX_ERROR_DEG on every angle, up to
 # ALIGN_MAX_GAP_S (a ship rolls with a period of several seconds). With the attitude's own rates
@@ -146,13 +148,37 @@ ALIGN_MAX_GAP_S = 2.0
 ALIGN_MAX_ERROR_DEG = 0.2
 
 
-def _sparse_attitude_at(a: _Attitude, t: Array, boot: NDArray[np.int64], max_gap_s: float
-                        ) -> tuple[Array, NDArray[np.bool_]]:
+def _across_gaps(a: _Attitude, src: slice | NDArray[np.bool_], ts: Array, ys: Array,
+                 lo: NDArray[np.intp], hi: NDArray[np.intp], s: Array
+                 ) -> tuple[Array, NDArray[np.bool_]]:
+    """(roll, pitch, yaw) over gaps wider than the gap always taken, and whether the estimated
+    interpolation error is within ALIGN_MAX_ERROR_DEG (see above)."""
+    h = (ts[hi] - ts[lo])[:, None]
+    dy = ys[hi] - ys[lo]
+    rates = None if a.rpy_rate_rad_s is None else a.rpy_rate_rad_s[src]
+    if rates is not None and np.all(np.isfinite(rates)):
+        m0, m1 = rates[lo], rates[hi]
+        y = (ys[lo] * (2 * s**3 - 3 * s**2 + 1) + m0 * h * (s**3 - 2 * s**2 + s)
+             + ys[hi] * (-2 * s**3 + 3 * s**2) + m1 * h * (s**3 - s**2))
+        err = np.abs(dy - h * (m0 + m1) / 2.0) / 8.0
+    else:
+        y = ys[lo] + dy * s
+        curv = np.zeros_like(ys)  # |θ''| at each source row from its neighbours
+        if len(ts) >= 3:
+            d1 = np.diff(ys, axis=0) / np.maximum(np.diff(ts), 1e-9)[:, None]
+            c = 2.0 * np.abs(np.diff(d1, axis=0)) / np.maximum(ts[2:] - ts[:-2], 1e-9)[:, None]
+            curv[1:-1] = c
+            curv[0], curv[-1] = c[0], c[-1]
+        err = h**2 * np.maximum(curv[lo], curv[hi]) / 8.0
+    return y, np.all(err <= np.radians(ALIGN_MAX_ERROR_DEG), axis=1)
+
+
+def _sparse_attitude_at(a: _Attitude, t: Array, boot: NDArray[np.int64], max_gap_s: float,
+                        sparse_ok: bool = True) -> tuple[Array, NDArray[np.bool_]]:
     """(roll, pitch, yaw) (N, 3) at ``t`` and validity, for gaps up to ALIGN_MAX_GAP_S judged
     by the estimated interpolation error (see above); gaps up to ``max_gap_s`` always valid."""
     out = np.full((len(t), 3), np.nan)
     ok = np.zeros(len(t), dtype=bool)
-    tol = np.radians(ALIGN_MAX_ERROR_DEG)
     src_rows = dict(quality.rows_by_value(a.boot))
     for b, dst in quality.rows_by_value(boot):
         src = src_rows.get(b)
@@ -168,24 +194,12 @@ def _sparse_attitude_at(a: _Attitude, t: Array, boot: NDArray[np.int64], max_gap
         s = np.clip((td - ts[lo]) / np.maximum(h, 1e-9), 0.0, 1.0)[:, None]
         dy = ys[hi] - ys[lo]
         y = ys[lo] + dy * s  # linear within max_gap_s, as always
-        wide = (h > max_gap_s)[:, None]
-        if a.rpy_rate_rad_s is not None and np.all(np.isfinite(a.rpy_rate_rad_s[src])):
-            m0, m1 = a.rpy_rate_rad_s[src][lo], a.rpy_rate_rad_s[src][hi]
-            hh = h[:, None]
-            hermite = (ys[lo] * (2 * s**3 - 3 * s**2 + 1) + m0 * hh * (s**3 - 2 * s**2 + s)
-                       + ys[hi] * (-2 * s**3 + 3 * s**2) + m1 * hh * (s**3 - s**2))
-            y = np.where(wide, hermite, y)
-            err = np.abs(dy - hh * (m0 + m1) / 2.0) / 8.0
-        else:
-            curv = np.zeros_like(ys)  # |θ''| at each source row from its neighbours
-            if len(ts) >= 3:
-                d1 = np.diff(ys, axis=0) / np.maximum(np.diff(ts), 1e-9)[:, None]
-                c = 2.0 * np.abs(np.diff(d1, axis=0)) / np.maximum(ts[2:] - ts[:-2], 1e-9)[:, None]
-                curv[1:-1] = c
-                curv[0], curv[-1] = c[0], c[-1]
-            err = (h**2)[:, None] * np.maximum(curv[lo], curv[hi]) / 8.0
         inside = (td >= ts[0]) & (td <= ts[-1])
-        valid = inside & ((h <= max_gap_s) | ((h <= ALIGN_MAX_GAP_S) & np.all(err <= tol, 1)))
+        valid = inside & (h <= max_gap_s)
+        wide = (h > max_gap_s) & (h <= ALIGN_MAX_GAP_S) & inside
+        if sparse_ok and wide.any() and float(np.median(np.diff(ts))) > max_gap_s:
+            y[wide], good = _across_gaps(a, src, ts, ys, lo[wide], hi[wide], s[wide])
+            valid[wide] = good
         out[dst] = y
         ok[dst] = valid
     return out, ok
@@ -217,12 +231,13 @@ def attitude_quality(att: AttitudeStream) -> quality.AttitudeQuality:
 
 
 def attitude_at(att: AttitudeStream, t: Array, boot: NDArray[np.int64], max_gap_s: float,
-                lag_s: float = 0.0) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
+                lag_s: float = 0.0, sparse: bool = False
+                ) -> tuple[Array, NDArray[np.bool_], NDArray[np.bool_]]:
     """(roll, pitch, yaw unwrapped) (N, 3) rad at the mag times minus ``lag_s``, validity,
     and which fell across an attitude jump (not valid either). Rows that
     :func:`quality.attitude_quality` rejects (non-finite, out of time order) are left out."""
     a = _attitude(att)
-    out, ok = _sparse_attitude_at(a, t - lag_s, boot, max_gap_s)
+    out, ok = _sparse_attitude_at(a, t - lag_s, boot, max_gap_s, sparse)
     jumped = ok & crosses(a.t_s, a.boot, a.jump_after, t - lag_s, boot)
     return out, ok & ~jumped, jumped
 
@@ -307,10 +322,10 @@ def undo_correction(mag: MagStream, timeline: ParamTimeline) -> Array:
 
 
 def with_lag(log: LogData, s: CompassSamples, lag_s: float, max_gap_s: float,
-             yaw_track: "YawTrack | None" = None) -> CompassSamples:
+             yaw_track: "YawTrack | None" = None, sparse: bool = False) -> CompassSamples:
     """The same samples with the attitude (and reference yaw) taken ``lag_s`` earlier; samples
     that then fall into an attitude gap or across an attitude jump are dropped and counted."""
-    att, ok, jumped = attitude_at(log.attitude, s.t_s, s.boot, max_gap_s, lag_s)
+    att, ok, jumped = attitude_at(log.attitude, s.t_s, s.boot, max_gap_s, lag_s, sparse)
     if yaw_track is not None:
         ref, ref_ok = _track_at(yaw_track, s.t_s - lag_s, s.boot)
         att[:, 2], ok = ref[:, 0], ok & ref_ok
@@ -344,9 +359,11 @@ class YawTrack:
 def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
           lag_s: float = 0.0, position: tuple[float, float] | None = None,
           decimal_year: float | None = None, field_model: str = "wmm",
-          yaw_track: YawTrack | None = None) -> CompassSamples:
+          yaw_track: YawTrack | None = None, sparse: bool = False) -> CompassSamples:
     """Aligned, corrected-for-the-vehicle samples of one compass of a log; the yaw comes from
-    ``yaw_track`` when one is given (roll and pitch always from the attitude)."""
+    ``yaw_track`` when one is given (roll and pitch always from the attitude). ``sparse``: align
+    across the gaps of a sparse attitude stream where the interpolation is good enough
+    (:data:`ALIGN_MAX_ERROR_DEG`; replay of a whole log, not the live collector's chunks)."""
     a = log.attitude
     aq = attitude_quality(a)
     mq = quality.mag_quality(mag.t_s, mag.boot, mag.field_mG, aq, a.t_s, a.boot)
@@ -354,7 +371,7 @@ def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
         raise LogError(f"compass {mag.index}: no usable magnetometer sample ("
                        f"{quality.describe_mag(mq.quality)})")
     usable = mq.keep  # finite, in time order, not saturated, frozen or just after a reboot
-    att, ok, jumped = attitude_at(a, mag.t_s, mag.boot, max_gap_s, lag_s)
+    att, ok, jumped = attitude_at(a, mag.t_s, mag.boot, max_gap_s, lag_s, sparse)
     rejected = {**mq.rejected, "attitude_jump": int(np.count_nonzero(usable & jumped)),
                 "attitude_gap": int(np.count_nonzero(usable & ~ok & ~jumped))}
     if yaw_track is not None:

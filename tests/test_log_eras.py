@@ -111,7 +111,7 @@ def test_tlog_with_attitude_at_1_hz(session, tmp_path):
     assert 0.9 <= len(thin.attitude.t_s) / (DURATION_S * 1.0) <= 1.1
     assert thin.attitude.rates_rad_s is not None
     for m_full, m_thin in zip(full.mags, thin.mags):
-        s_full, s_thin = align(full, m_full), align(thin, m_thin)
+        s_full, s_thin = align(full, m_full), align(thin, m_thin, sparse=True)
         assert len(s_thin) >= 0.8 * len(s_full)  # most are close enough to align
         k = np.isin(s_full.t_s, s_thin.t_s)
         for got, want in ((s_thin.roll_rad, s_full.roll_rad[k]),
@@ -138,7 +138,7 @@ def test_the_fixed_025_s_gap_would_have_left_nothing(session, tmp_path):
     write_like(thin, path)  # DataFlash: no rates
     log = read_log(path)
     assert log.attitude.rates_rad_s is None
-    s = align(log, log.mags[0])
+    s = align(log, log.mags[0], sparse=True)
     full = read_log(tlog)
     s_full = align(full, full.mags[0])
     k = np.isin(s_full.t_s, s.t_s)

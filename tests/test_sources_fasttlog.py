@@ -345,9 +345,12 @@ _NAMES = [n for n in tlog.MESSAGES if n != "HEARTBEAT"] + ["HEARTBEAT"] * 2
 
 
 def _field(cls: Any, name: str, ctype: str) -> hs.SearchStrategy[Any]:
+    length = cls.array_lengths[cls.ordered_fieldnames.index(name)]
     if ctype == "char":
-        length = cls.array_lengths[cls.ordered_fieldnames.index(name)]
         return hs.binary(max_size=length)
+    if length:  # a numeric array (HOME_POSITION.q)
+        one = hs.floats(width=32) if ctype == "float" else hs.integers(*_INT_RANGES[ctype])
+        return hs.lists(one, min_size=length, max_size=length)
     if ctype == "float":
         return hs.floats(width=32)
     if name == "time_usec" and ctype == "uint64_t":  # boot clocks, wrapped, UNIX, or any
