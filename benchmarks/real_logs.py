@@ -186,6 +186,8 @@ def _from_json(out: Outcome, cal: dict) -> None:
             missing.append(f"compass {c['index']}: " + "; ".join(o["missing_motion"]))
     if missing and not out.why:
         out.why = "; ".join(missing)
+    if not out.why and out.exit_code == 3:  # refused for what the vehicle can hold: its warning
+        out.why = "; ".join(w for w in cal.get("warnings", []) if "cannot be written" in w)
     if not out.why and out.exit_code == 0:
         out.why = "calibrated"
 

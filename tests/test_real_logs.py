@@ -50,5 +50,6 @@ def test_every_refusal_is_one_line_with_a_reason(results):
 
 def test_exit_3_names_what_is_missing(results):
     vague = [(r.path, r.why) for r in results if r.exit_code == 3
-             and not (r.motion_named or "--position" in r.why or "--date" in r.why)]
+             and not (r.motion_named or "--position" in r.why or "--date" in r.why
+                      or "cannot be written" in r.why)]
     assert not vague
