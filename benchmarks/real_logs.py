@@ -67,7 +67,8 @@ class Outcome:
 
     @property
     def motion_named(self) -> bool:
-        return self.exit_code == 3 and bool(MOTION_WORDS.search(self.why))
+        return (self.exit_code == 3 and bool(MOTION_WORDS.search(self.why))
+                and "cannot be written" not in self.why)  # the vehicle's limit, not motion
 
     @property
     def good(self) -> bool:
