@@ -13,6 +13,8 @@ from pathlib import Path
 from companion import __version__
 from companion.ardupilot import ParamError
 from companion.estimation.fit import FitError
+from companion.estimation.uncertainty import (REFERENCE_CORRELATION_S, VERTICAL_BIAS_DEG,
+                                              VERTICAL_DRIFT_DEG, VERTICAL_ERROR_DEG)
 from companion.geomag import GeomagError
 from companion.pipeline import Settings
 from companion.sources import LogError
@@ -66,13 +68,35 @@ def _positive(text: str) -> float:
     return v
 
 
+def _non_negative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 <= v < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number ≥ 0, got {text!r}")
+    return v
+
+
 def add_settings_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("calibration")
     g.add_argument("--compass", type=int, choices=(1, 2, 3), help="calibrate only this compass")
     g.add_argument("--max-predicted-error-deg", type=_positive, default=1.0,
                    help="refuse (exit 3) above this predicted heading error (default 1)")
-    g.add_argument("--vertical-error-deg", type=_positive, default=0.1,
-                   help="roll/pitch error σB of the attitude reference (default 0.1)")
+    g.add_argument("--vertical-error-deg", type=_positive, default=VERTICAL_ERROR_DEG,
+                   help="roll/pitch error σB of the attitude reference, its random part "
+                        f"(default {VERTICAL_ERROR_DEG}: a real EKF in waves)")
+    g.add_argument("--reference-correlation-s", type=_non_negative,
+                   default=REFERENCE_CORRELATION_S,
+                   help="correlation time of that error, 0 for white "
+                        f"(default {REFERENCE_CORRELATION_S})")
+    g.add_argument("--vertical-bias-deg", type=_non_negative, default=VERTICAL_BIAS_DEG,
+                   help="σ of the reference's constant roll/pitch bias: harmless to the "
+                        "compass, but one heading cannot tell it from an inclination anomaly "
+                        f"(default {VERTICAL_BIAS_DEG})")
+    g.add_argument("--vertical-drift-deg", type=_non_negative, default=VERTICAL_DRIFT_DEG,
+                   help="σ of how much that bias moves between legs and turns "
+                        f"(default {VERTICAL_DRIFT_DEG})")
     g.add_argument("--max-dropped-rotation-deg", type=_positive, default=0.05,
                    help="drop the soft-iron rotation when it costs less heading than this, "
                         "else write a custom orientation (default 0.05)")
@@ -103,8 +127,9 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
                    help="the magnetometer's overall gain with the ship's iron is as the current "
                         "calibration says: lets the field's intensity anomaly be estimated too")
     g.add_argument("--reference-error-deg", type=_positive, default=0.1,
-                   help="σ of the true-heading reference per sample, for the measured "
-                        "declination's error (default 0.1)")
+                   help="σ of the true-heading reference per sample (white; its slow wander "
+                        "is the reference kind's), for the fit's and the measured declination's "
+                        "error (default 0.1)")
     g.add_argument("--position", type=_position, metavar="LAT,LON",
                    help="position to use when the log has no GPS fix")
     g.add_argument("--date", type=_date, metavar="YYYY-MM-DD",
@@ -114,6 +139,9 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
 def settings_from(args: argparse.Namespace) -> Settings:
     return Settings(compass=args.compass, max_predicted_error_deg=args.max_predicted_error_deg,
                     vertical_error_deg=args.vertical_error_deg,
+                    reference_correlation_s=args.reference_correlation_s,
+                    vertical_bias_deg=args.vertical_bias_deg,
+                    vertical_drift_deg=args.vertical_drift_deg,
                     max_dropped_rotation_deg=args.max_dropped_rotation_deg,
                     field_model=args.field_model, position=args.position,
                     decimal_year=args.date, reference=args.reference, lag_s=args.lag_s,

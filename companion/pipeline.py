@@ -23,6 +23,7 @@ from companion.estimation.lag import LagEstimate, estimate_lag, estimate_lag_ver
 from companion.estimation.localfield import (ANOMALY_TERMS, FieldAnomaly, MeasuredField, combine,
                                              estimable_anomalies, fit_joint, measured_field,
                                              vehicle_model)
+from companion.estimation import uncertainty
 from companion.estimation.yawfree import fit_yaw_free, fit_yaw_free_joint
 from companion.vehicle_params import VehicleOutcome, VehicleWide, choose, vehicle_wide
 from companion.samples import (CompassSamples, ParamTimeline, YawTrack, align, thinned,
@@ -40,7 +41,11 @@ class Settings:
 
     compass: int | None = None  # None: every compass in the log
     max_predicted_error_deg: float = 1.0
-    vertical_error_deg: float = 0.1  # σB of the attitude reference's roll/pitch
+    vertical_error_deg: float = uncertainty.VERTICAL_ERROR_DEG  # σB of the reference's
+    # roll/pitch, random part (real EKF in waves: 0.15° / 0.26°), correlated over ...
+    reference_correlation_s: float = uncertainty.REFERENCE_CORRELATION_S  # ... this time
+    vertical_bias_deg: float = uncertainty.VERTICAL_BIAS_DEG  # σ of its constant bias
+    vertical_drift_deg: float = uncertainty.VERTICAL_DRIFT_DEG  # σ of the bias's slow change
     max_dropped_rotation_deg: float = 0.05
     max_gap_s: float = 0.25
     field_model: str = "wmm"
@@ -190,6 +195,19 @@ class CompassFit:
     anomaly: FieldAnomaly
 
 
+def reference_errors(s: CompassSamples, settings: Settings, reference: Reference
+                     ) -> uncertainty.ReferenceErrors:
+    """The reference's errors as the user states them (honest defaults), and the lag's σ."""
+    lag_sigma = float(getattr(s.lag, "sigma_s", 0.0) or 0.0)
+    return uncertainty.ReferenceErrors.stated(
+        vertical_error_deg=settings.vertical_error_deg,
+        correlation_s=settings.reference_correlation_s,
+        vertical_bias_deg=settings.vertical_bias_deg,
+        vertical_drift_deg=settings.vertical_drift_deg, yaw_source=reference.yaw_source,
+        yaw_error_deg=settings.reference_heading_error_deg,
+        lag_sigma_s=lag_sigma if np.isfinite(lag_sigma) else 0.0)
+
+
 def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
                 current: dict[str, float], chart: geomag.EarthField | None = None) -> CompassFit:
     """Fit one compass's aligned samples and judge the motion: by batch least squares against
@@ -201,6 +219,8 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
     prior = Prior.loose(ardupilot.CompassCorrection.from_params(s.index, current).implied_model(),
                         settings.prior_sigma_F, settings.prior_sigma_M_mG)
     earth_body = frames.earth_to_body(s.field_ned_mG, roll, pitch, yaw)  # T_i (eq. 4-5)
+    errors = reference_errors(s, settings, reference)
+    motion = uncertainty.Motion(s.t_s, s.boot, roll, pitch, yaw, s.field_ned_mG, errors)
     if settings.local_field == "chart":
         estimate, why = (), tuple((n, "the chart is trusted (--local-field chart)")
                                   for n in ANOMALY_TERMS)
@@ -221,31 +241,39 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
             nonlocal anomaly
             joint = fit_yaw_free_joint(s.raw_mG, roll, pitch, s.field_ned_mG, start=start,
                                        prior=p, estimate=estimate, chart_sigma=chart_sigma,
-                                       known_scale=settings.known_scale, not_estimated=why)
+                                       known_scale=settings.known_scale, not_estimated=why,
+                                       motion=motion)
             anomaly = joint.anomaly
             return joint.fit
     elif not estimate:
         def solve(p: Prior) -> PoissonFit:
-            return fit_poisson(earth_body, s.raw_mG, prior=p)
+            return fit_poisson(earth_body, s.raw_mG, prior=p, motion=motion)
     else:  # the Poisson model with the local field's error against the chart (joint fit)
         def solve(p: Prior) -> PoissonFit:
             nonlocal anomaly
             joint = fit_joint(s.raw_mG, roll, pitch, yaw, s.field_ned_mG, prior=p,
                               known_scale=settings.known_scale, estimate=estimate,
-                              chart_sigma=chart_sigma, not_estimated=why)
+                              chart_sigma=chart_sigma, not_estimated=why, motion=motion)
             anomaly = joint.anomaly
             return joint.fit
     fit = solve(prior)
     # partial observability: what the data barely see is held at the current calibration,
     # not left to drift with the noise (flat water: c, f, k against P, Q, R)
     unseen = [t for t, seen in fit.estimated(OBSERVED_RATIO).items() if not seen]
-    if unseen:  # the uncertainty stays the loose fit's: a kept term is only as good as before
-        first = anomaly
-        fit = replace(solve(prior.pinning(unseen)), covariance=fit.covariance, prior=prior,
-                      kept=tuple(unseen))
-        anomaly = replace(anomaly, **{f"{n}_sigma_{u}": getattr(first, f"{n}_sigma_{u}")
-                                      for n, u in zip(ANOMALY_TERMS, ("deg", "deg", "pct"))
-                                      if n in anomaly.estimated})
+    if unseen:  # a kept term is only as good as the current calibration: its covariance
+        # counts that calibration's own error and what it drags the free terms by (U6); both
+        # covariances honest, the terms are held only where holding predicts better
+        loose, loose_anomaly = fit, anomaly
+        held = replace(solve(prior.pinning(unseen)), prior=prior, kept=tuple(unseen))
+
+        def predicted(f: PoissonFit, a: FieldAnomaly) -> float:
+            return observability(f, np.mean(a.apply(s.field_ned_mG), axis=0), yaw, roll,
+                                 pitch, settings.max_predicted_error_deg
+                                 ).predicted_heading_error_deg
+
+        fit = held
+        if predicted(loose, loose_anomaly) < predicted(held, anomaly):  # near it, not at it
+            fit, anomaly = replace(loose, kept=tuple(unseen)), loose_anomaly
     if anomaly.estimated:  # from here on the samples carry the local field
         s = replace(s, field_ned_mG=anomaly.apply(s.field_ned_mG))
     mean_field = np.mean(s.field_ned_mG, axis=0)
@@ -253,7 +281,7 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
     incl = float(np.degrees(np.arctan2(mean_field[2], h_mG)))
     obs = observability(fit, mean_field, yaw, roll, pitch, settings.max_predicted_error_deg)
     sigma_k = float(np.mean(fit.sigma_mG[:2]))
-    budget = error_budget(sigma_k, h_mG, incl, settings.vertical_error_deg)
+    budget = error_budget(sigma_k, h_mG, incl, errors.vertical_sigma_deg)
     return CompassFit(s, fit, obs, budget, mean_field, anomaly)
 
 
@@ -296,7 +324,7 @@ def realise(cf: CompassFit, current: dict[str, float], solution: ardupilot.Param
     ok = cf.observability.predicted_heading_error_deg <= settings.max_predicted_error_deg
     mfield = measured_field(fit.model.correct(s.raw_mG), roll, pitch,
                            s.yaw_rad if measured else None, sigma_k_mG=cf.budget.sigma_k_mG,
-                           sigma_B_deg=settings.vertical_error_deg,
+                           sigma_B_deg=cf.budget.sigma_B_deg,
                            sigma_reference_deg=settings.reference_heading_error_deg)
     decl_sigma = cf.anomaly.declination_sigma_deg if "declination" in cf.anomaly.estimated \
         else chart_declination_sigma_deg

@@ -15,13 +15,14 @@ memory O(1) in samples, and merging two sets is an addition.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from typing import Iterable
 
 from numpy.typing import ArrayLike, NDArray
 
+from companion.estimation import uncertainty
 from companion.model import PoissonModel
 
 Array = NDArray[np.float64]
@@ -90,19 +91,26 @@ class Prior:
     """
 
     model: PoissonModel
-    sigma: Array  # (12,) standard deviations of TERMS
+    sigma: Array  # (12,) standard deviations of TERMS, as the fit weighs the prior
+    spread: Array | None = None  # (12,) how far the current calibration really may be off
+    # (None: ``sigma``); a held term is fitted with a tiny σ but is only as good as its spread
 
     @classmethod
     def loose(cls, model: PoissonModel, sigma_F: float = 0.05,
               sigma_M_mG: float = 1000.0) -> "Prior":
         return cls(model, np.tile([sigma_F] * 3 + [sigma_M_mG], 3).astype(float))
 
+    @property
+    def real_spread(self) -> Array:
+        return self.sigma if self.spread is None else self.spread
+
     def pinning(self, terms: Iterable[str]) -> "Prior":
-        """The same prior with ``terms`` held at their prior value."""
+        """The same prior with ``terms`` held at their prior value (their spread kept: the
+        honest covariance counts what holding them costs, uncertainty (U6))."""
         sd = self.sigma.copy()
         for name in terms:
             sd[TERMS.index(name)] = PINNED * (1.0 if TERMS.index(name) % 4 < 3 else 100.0)
-        return Prior(self.model, sd)
+        return Prior(self.model, sd, self.real_spread.copy())
 
 
 PINNED = 1e-6  # σ of a term held at its prior value
@@ -114,13 +122,15 @@ class PoissonFit:
     """Result of :func:`fit_poisson`."""
 
     model: PoissonModel
-    covariance: Array  # (12, 12) of TERMS (rows of S), axes taken as independent
+    covariance: Array  # (12, 12) of TERMS (rows of S): the honest one (uncertainty.py) when
+    # the fit was given the motion, else white independent samples with axes independent
     sigma_mG: Array  # (3,) robust residual standard deviation per axis
     residual_rms_mG: float  # RMS residual norm over the samples kept
     weights: Array  # (N,) final weights (0 = rejected as an outlier)
     outliers: int
     prior: Prior | None = None
     kept: tuple[str, ...] = ()  # terms held at the prior (the current calibration)
+    honest: uncertainty.Honest | None = None  # how the covariance was made, when honest
 
     @property
     def samples_used(self) -> int:
@@ -154,11 +164,13 @@ def _robust_sigma(res: Array, kept: NDArray[np.bool_]) -> Array:
 
 def fit_poisson(earth_body_mG: ArrayLike, raw_mG: ArrayLike, *, huber_k: float = 2.0,
                 reject_sigma: float = 6.0, iterations: int = 8,
-                prior: Prior | None = None) -> PoissonFit:
+                prior: Prior | None = None,
+                motion: uncertainty.Motion | None = None) -> PoissonFit:
     """Fit ``raw = (I + F) T + M`` given ``T`` (N, 3) and ``raw`` (N, 3), both body FRD, mG.
 
     Internally samples are columns, as in (8): ``A`` (4, N), ``Δ`` (3, N), so every step is
-    one matrix product.
+    one matrix product. ``motion``: the samples' times, attitude and the reference's errors;
+    with it the covariance is the honest one (uncertainty (U2)-(U6)).
     """
     t = np.asarray(earth_body_mG, dtype=float)
     raw = np.asarray(raw_mG, dtype=float)
@@ -216,5 +228,49 @@ def fit_poisson(earth_body_mG: ArrayLike, raw_mG: ArrayLike, *, huber_k: float =
             cov[4 * j:4 * j + 4, 4 * j:4 * j + 4] = block
         res = d - s_hat @ a
     rms = float(np.sqrt(np.mean(np.einsum("in,in->n", res[:, kept], res[:, kept]))))
-    return PoissonFit(PoissonModel.from_matrix(s_hat), cov, np.sqrt(var), rms, w,
-                      int(np.count_nonzero(good & ~kept)), prior)
+    model = PoissonModel.from_matrix(s_hat)
+    honest = None
+    if motion is not None:
+        honest = poisson_honest(motion, a, res, kept, model, np.sqrt(var), prior,
+                                (a * w) @ a.T)
+        cov = honest.covariance
+    return PoissonFit(model, cov, np.sqrt(var), rms, w, int(np.count_nonzero(good & ~kept)),
+                      prior, honest=honest)
+
+
+def made_honest(fit: PoissonFit, earth_body_mG: ArrayLike, raw_mG: ArrayLike,
+                motion: uncertainty.Motion) -> PoissonFit:
+    """``fit`` (of these samples) with its honest covariance: as ``fit_poisson(...,
+    motion=motion)`` without fitting again."""
+    t = np.asarray(earth_body_mG, dtype=float)
+    kept = fit.weights > 0
+    a = np.ones((4, len(t)))
+    a[:3] = np.where(kept[:, None], t, 0.0).T
+    res = np.where(kept[:, None], np.asarray(raw_mG, dtype=float) - t, 0.0).T \
+        - fit.model.matrix @ a
+    honest = poisson_honest(motion, a, res, kept, fit.model, fit.sigma_mG, fit.prior,
+                            (a * kept) @ a.T)
+    return replace(fit, covariance=honest.covariance, honest=honest)
+
+
+def poisson_honest(motion: uncertainty.Motion, a: Array, res: Array, kept: NDArray[np.bool_],
+                   model: PoissonModel, sigma_mG: Array, prior: Prior | None, ata: Array
+                   ) -> uncertainty.Honest:
+    """The honest covariance of a Poisson fit (uncertainty.linear_fit_honest): ``a`` (4, N)
+    and ``res`` (3, N) as in (8), ``kept`` the samples used (``ata`` their A Aᵀ),
+    ``sigma_mG`` the axes' noise."""
+    rows_used = np.flatnonzero(kept)
+    pick, thin = uncertainty.thin_rows(len(rows_used))
+    idx = rows_used[pick]
+    rows = np.zeros((len(idx), 3, 12))
+    for j in range(3):
+        rows[:, j, 4 * j:4 * j + 4] = a[:, idx].T
+    info = np.zeros((12, 12))
+    for j in range(3):
+        info[4 * j:4 * j + 4, 4 * j:4 * j + 4] = ata / sigma_mG[j] ** 2
+    pi = spread = None
+    if prior is not None:
+        pi, spread = 1.0 / prior.sigma ** 2, prior.real_spread
+        info = info + np.diag(pi)
+    return uncertainty.linear_fit_honest(motion, rows, idx, thin, res[:, idx].T, model.gain,
+                                         sigma_mG, info, pi, spread)

@@ -38,8 +38,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion import frames, geomag
+from companion.estimation import uncertainty
 from companion.estimation.fit import (OBSERVED_RATIO, TERMS, PoissonFit, Prior, fit_poisson,
-                                      stable_inverse)
+                                      made_honest, stable_inverse)
 from companion.model import PoissonModel
 
 Array = NDArray[np.float64]
@@ -125,9 +126,14 @@ def fit_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_
               chart_ned_mG: ArrayLike, *, estimate: tuple[str, ...],
               prior: Prior | None = None, known_scale: bool = False,
               chart_sigma: ArrayLike | None = None,
-              not_estimated: tuple[tuple[str, str], ...] = ()) -> JointFit:
+              not_estimated: tuple[tuple[str, str], ...] = (),
+              motion: uncertainty.Motion | None = None) -> JointFit:
     """Poisson model and local-field anomalies ``estimate`` (names of ANOMALY_TERMS) from raw
     samples (N, 3) mG, the reference attitude (N,) rad and the chart field (N, 3) NED mG.
+    ``motion``: the samples' times and the reference's errors; with it every covariance, the
+    anomalies' whose σ the gate below judges included, is the honest one (uncertainty.py;
+    the anomalies' counts a constant tilt bias, which one heading cannot tell from an
+    inclination anomaly).
 
     ``chart_sigma``: the chart's own uncertainty (δD rad, δI rad, ε), the field model's error
     model. An anomaly the motion does not fix ``CHART_RATIO`` times better than that (or ten
@@ -137,7 +143,8 @@ def fit_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_
     raw = np.asarray(raw_mG, dtype=float)
     roll, pitch, yaw = (np.asarray(a, dtype=float) for a in (roll_rad, pitch_rad, yaw_rad))
     chart = np.asarray(chart_ned_mG, dtype=float)
-    robust = fit_poisson(frames.earth_to_body(chart, roll, pitch, yaw), raw, prior=prior)
+    chart_body = frames.earth_to_body(chart, roll, pitch, yaw)
+    robust = fit_poisson(chart_body, raw, prior=prior)  # the start, and the weights
     use = robust.weights > 0
     # samples as columns, as in (8): raw (3, N), C^T (3, 3, N) NED -> body (eq. 4-5, once:
     # every pass rotates with it), the chart's angles (3, N), the weights (N,)
@@ -189,7 +196,38 @@ def fit_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_
         x = cov @ rhs
         s = x[:12].reshape(3, 4)
         res = delta - s[:, :3] @ t - s[:, 3:] - np.tensordot(x[12:], kk, axes=(0, 1))
+        nonlocal last_info
+        last_info = info
         return x, cov, res
+
+    last_info = np.zeros((0, 0))
+
+    def honest(cols: list[int]) -> uncertainty.Honest | None:
+        """The honest covariance at the solution (uncertainty.linear_fit_honest), on an even
+        subsample of the samples used."""
+        if motion is None:
+            return None
+        used = np.flatnonzero(use)
+        pick, thin = uncertainty.thin_rows(len(used))
+        r, c_t, angles = everything[0][:, pick], everything[1][..., pick], everything[2][:, pick]
+        fields = _field_and_derivatives(angles, alpha, cols)
+        rotated = sum(c_t[:, j] * fields[:, None, j] for j in range(3))
+        t = rotated[0]
+        kk = np.tensordot(np.eye(3) + s_hat[:, :3], rotated[1:], axes=(1, 1))  # (3, k, n)
+        res = r - t - s_hat[:, :3] @ t - s_hat[:, 3:]
+        k = len(cols)
+        rows = np.zeros((len(pick), 3, 12 + k))
+        for j in range(3):
+            rows[:, j, 4 * j:4 * j + 3] = t.T
+            rows[:, j, 4 * j + 3] = 1.0
+            rows[:, j, 12:] = kk[j].T
+        pi = np.concatenate([np.zeros(12) if prior is None else 1.0 / prior.sigma ** 2,
+                             1.0 / ANOMALY_PRIOR_SIGMA[cols] ** 2])
+        spread = np.concatenate([np.full(12, np.inf) if prior is None else prior.real_spread,
+                                 ANOMALY_PRIOR_SIGMA[cols]])
+        return uncertainty.linear_fit_honest(motion, rows, used[pick], thin, res.T,
+                                             np.eye(3) + s_hat[:, :3], np.sqrt(var), last_info,
+                                             pi, spread)
 
     def advance(samples: tuple[Array, ...], thin: float, cols: list[int]
                 ) -> tuple[bool, Array, Array]:
@@ -212,18 +250,24 @@ def fit_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_
                 break
         if step > 1:  # then once on every sample
             _, cov, res = advance(everything, 1.0, cols)
+        fair = honest(cols)
+        anomaly_cov = cov if fair is None else fair.anomaly_covariance
+        if fair is not None:
+            cov = fair.covariance
         sigma = np.full(3, np.nan)
-        sigma[cols] = np.sqrt(np.diag(cov)[12:])
+        sigma[cols] = np.sqrt(np.diag(anomaly_cov)[12:])
         unseen = unseen_anomalies(estimate, alpha, sigma, chart_sigma)
         if not unseen:
             rms = float(np.sqrt(np.mean(np.sum(res ** 2, axis=0))))
             fit = PoissonFit(PoissonModel.from_matrix(s_hat), cov[:12, :12], np.sqrt(var), rms,
-                             robust.weights, robust.outliers, prior)
+                             robust.weights, robust.outliers, prior, honest=fair)
             return JointFit(fit, anomaly_result(alpha, sigma, estimate, not_estimated), cov)
         # the chart for those, and the rest again from here (a warm start: a pass or two)
         alpha[[ANOMALY_TERMS.index(n) for n in unseen]] = 0.0
         estimate = tuple(n for n in estimate if n not in unseen)
         not_estimated = not_estimated + tuple(unseen.items())
+    if motion is not None:  # no anomaly taken: the Poisson fit against the chart, honest
+        robust = made_honest(robust, chart_body, raw, motion)
     return JointFit(robust, anomaly_result(np.zeros(3), np.full(3, np.nan), (), not_estimated),
                     robust.covariance)
 

@@ -126,6 +126,8 @@ def _missing_motion(span: float, roll_range: tuple[float, float],
         words.append(f"needs {axis} (roll {roll_pp:.1f}°, pitch {pitch_pp:.1f}° peak to peak)")
     elif span < 90.0:
         words.append(f"turn through at least 90° (headings seen span {span:.0f}°)")
+    elif span < 270.0:
+        words.append(f"turn further, through more headings (headings seen span {span:.0f}°)")
     if roll_pp < 3.0 and pitch_pp < 3.0:
         words.append(f"needs rolling or pitching of a few degrees: the vertical terms cannot be "
                      f"seen on a level hull (roll {roll_pp:.1f}°, pitch {pitch_pp:.1f}°)")

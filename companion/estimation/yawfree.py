@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion import frames
+from companion.estimation import uncertainty
 from companion.estimation.fit import (MAD_TO_SIGMA, FitError, PoissonFit, Prior,
                                       stable_inverse)
 from companion.estimation.localfield import (ANOMALY_PRIOR_SIGMA, ANOMALY_TERMS, SCALE_PINNED,
@@ -285,6 +286,49 @@ def _solve(p: Array, s: _Samples, cols: list[int], scale: float, beliefs: _Belie
     return _descend(p, s, cols, scale, beliefs, weight=1.0, newton=True, damping=DAMPING[1])
 
 
+def _spread12(prior: Prior | None, sd12: Array) -> Array:
+    """The real spread of the prior in (G, m), as ``sd12`` is its σ (a held term's spread is
+    the loose prior's, Prior.spread)."""
+    if prior is None:
+        return np.full(12, np.inf)
+    sd = prior.real_spread.reshape(3, 4)
+    return np.concatenate([sd[:, :3].ravel(), sd[:, 3]])
+
+
+def _honest(motion: uncertainty.Motion, idx: NDArray[np.intp], keep: NDArray[np.bool_],
+            p: Array, samples: "_Samples", cols: list[int], scale: float, sig: Array,
+            thin: float, info: Array, prior_precision: Array, prior_spread: Array
+            ) -> uncertainty.Honest:
+    """The honest covariance of the solve in p = (G, m, α) (uncertainty.honest): the residuals
+    (vertical, horizontal) of the samples kept, an even subsample of them, and how they move
+    with the reference's roll and pitch (central differences of the levelling)."""
+    kept = np.flatnonzero(keep)
+    pick, more = uncertainty.thin_rows(len(kept))
+    at = kept[pick]
+    sub = _Samples(*(np.ascontiguousarray(a[..., at])
+                     for a in (samples.raw, samples.level, samples.z, samples.h)))
+    res, jac = _evaluate(p, sub, cols, scale)
+    n = len(sub)
+    roll, pitch = motion.roll_rad[idx[at]], motion.pitch_rad[idx[at]]
+    by_angle = np.zeros((n, 2, 3))
+    step = 1e-5
+    for c in (0, 1):
+        moved = []
+        for sign in (1.0, -1.0):
+            r, q = roll + sign * step * (c == 0), pitch + sign * step * (c == 1)
+            lv = frames.euler_to_dcm(r, q, np.zeros(n)).transpose(1, 2, 0)
+            moved.append(_evaluate(p, _Samples(sub.raw, np.ascontiguousarray(lv), sub.z, sub.h),
+                                   cols, scale)[0])
+        by_angle[:, :, c] = ((moved[0] - moved[1]) / (2 * step)).reshape(2, n).T
+    unit = 1.0 / (scale * sig)  # to units of each row's robust σ, as the information's
+    jac_rows = (jac / scale).reshape(len(p), 2, n).transpose(2, 1, 0) / sig[None, :, None]
+    sens = uncertainty.Sensitivities(
+        motion.t_s[idx[at]], motion.boot[idx[at]], jac_rows,
+        res.reshape(2, n).T * unit[None, :], by_angle * unit[None, :, None],
+        uncertainty.attitude_rate(motion, idx[at]), thin * more)
+    return uncertainty.honest(sens, motion.errors, info, prior_precision, prior_spread)
+
+
 def fit_yaw_free(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike,
                  field_ned_mG: ArrayLike, *, start: PoissonModel | None = None,
                  noise_mG: float = 2.0, prior: Prior | None = None) -> PoissonFit:
@@ -299,11 +343,14 @@ def fit_yaw_free_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayL
                        noise_mG: float = 2.0, prior: Prior | None = None,
                        estimate: tuple[str, ...] = (), known_scale: bool = False,
                        chart_sigma: ArrayLike | None = None,
-                       not_estimated: tuple[tuple[str, str], ...] = ()) -> JointFit:
+                       not_estimated: tuple[tuple[str, str], ...] = (),
+                       motion: uncertainty.Motion | None = None) -> JointFit:
     """:func:`fit_yaw_free` with the local field's inclination and intensity anomalies
     ``estimate`` (names of ANOMALY_TERMS, declination excluded: no heading shows it) solved
     together; what the motion does not fix better than the chart is dropped (as
-    :func:`localfield.fit_joint`)."""
+    :func:`localfield.fit_joint`). ``motion``: the samples' times and the reference's errors;
+    with it the covariances are the honest ones (uncertainty.py; roll and pitch errors only:
+    no heading is used)."""
     if "declination" in estimate:
         raise ValueError("the yaw-free solve cannot see the declination")
     raw = np.asarray(raw_mG, dtype=float)
@@ -354,10 +401,16 @@ def fit_yaw_free_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayL
         keep = np.all(np.abs(both) <= REJECT_SIGMA * sig[:, None], axis=0)
         jw = np.hstack([jac[:, :n][:, keep] / sig[0], jac[:, n:][:, keep] / sig[1]])
         trace_row = beliefs.rows(p)[1][:, -1] * np.sqrt(thin)  # d trace row / dp
-        cov_p = stable_inverse(jw @ jw.T * thin + np.diag(1.0 / p_sd ** 2)
-                               + np.outer(trace_row, trace_row))
+        info = jw @ jw.T * thin + np.diag(1.0 / p_sd ** 2) + np.outer(trace_row, trace_row)
+        cov_p = stable_inverse(info)
+        fair = None if motion is None else _honest(
+            motion, idx, keep, p, samples, cols, scale, sig, thin, info, 1.0 / p_sd ** 2,
+            np.concatenate([_spread12(prior, sd12), ANOMALY_PRIOR_SIGMA[cols]]))
+        anomaly_cov = cov_p if fair is None else fair.anomaly_covariance
+        if fair is not None:
+            cov_p = fair.covariance
         alpha, sigma = np.zeros(3), np.full(3, np.nan)
-        alpha[cols], sigma[cols] = p[12:], np.sqrt(np.diag(cov_p)[12:])
+        alpha[cols], sigma[cols] = p[12:], np.sqrt(np.diag(anomaly_cov)[12:])
         unseen = unseen_anomalies(estimate, alpha, sigma, chart_sigma)
         if not unseen:
             break
@@ -373,5 +426,5 @@ def fit_yaw_free_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayL
     rms = float(np.sqrt(np.mean(np.sum(both[:, keep] ** 2, axis=0))))
     fit = PoissonFit(model, _to_poisson_covariance(g, cov_p[:12, :12]),
                      np.array([sig[1], sig[1], sig[0]]), rms, weights,
-                     int(np.count_nonzero(~keep)), prior)
+                     int(np.count_nonzero(~keep)), prior, honest=fair)
     return JointFit(fit, anomaly_result(alpha, sigma, estimate, not_estimated), cov_p)

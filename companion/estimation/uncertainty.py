@@ -1,0 +1,476 @@
+"""The honest covariance of a fit: what really limits it, not white magnetometer noise alone.
+
+Every fit of this package (the Poisson fit against a reference heading, the joint fit with the
+local field, the yaw-free solve) is a (robust, weighted) least squares on residuals
+``r_i(p)`` (R rows per sample i, each already divided by its noise σ) with a Gaussian prior of
+precision ``Π`` on the parameters p. Near the solution (Gauss-Newton) its error is
+
+    p̂ − p = −A⁻¹ (g + Π δp₀),   A = Σ_i J_iᵀ J_i + Π,   g = Σ_i J_iᵀ ε_i          (U1)
+
+with ``J_i = ∂r_i/∂p`` (R×P), ``ε_i`` the errors in the residuals at the truth, δp₀ the error of
+the prior's mean (the vehicle's current calibration). Its covariance is the sandwich
+
+    Σ_p = A⁻¹ (M + Π Σ₀ Π) A⁻¹,   M = Cov(g),  Σ₀ = Cov(δp₀)                      (U2)
+
+which is ``A⁻¹`` only when the ε_i are independent of unit variance and the prior is right.
+They are not; what goes into M:
+
+(a) Residuals correlated in time. Estimated from the fit's own residuals: their correlation time
+    τ_r (from the autocorrelation of the residuals on the time axis, per boot), and the long-run
+    covariance of the score by batch means (a cluster-robust / Newey-West estimate with batches
+    of length ``B ≥ 6 τ_r`` on the time axis):
+
+        M_data = Σ_b G_b G_bᵀ,   G_b = Σ_{i ∈ b} J_iᵀ r̂_i                            (U3)
+
+(b) Errors in the regressors: the reference roll and pitch ``δφ, δθ`` (and (c) its yaw δψ). The
+    residual of a sample moves by ``K_i δa_i``, ``K_i = ∂r_i/∂(φ, θ, ψ)`` (R×3), so the score
+    carries ``d_i = J_iᵀ K_i`` (P×3) times the reference's error. Each angle's error is a sum of
+    Gauss-Markov processes (σ, τ): E δa_i δa_k = σ² exp(−|t_i − t_k|/τ), and
+
+        M_ref = Σ_c Σ_(σ,τ) σ² Σ_i Σ_k d_ic d_kcᵀ exp(−|t_i − t_k| / τ)                 (U4)
+
+    computed by block sums over time: the d_i summed in bins of τ/8 (D_b), then the sum over
+    bin lags ℓ up to 6τ, ``Σ_ℓ exp(−ℓΔ/τ) Σ_b (D_b D_{b+ℓ}ᵀ + D_{b+ℓ} D_bᵀ)`` — O(N) and a few
+    thousand bins for an hour (a white process, τ = 0, is ``σ² Σ_i d_i d_iᵀ``).
+    The reference's *constant* roll/pitch bias is left out of (U4): a compass fitted against a
+    biased vertical is right in that vertical's frame, the one the vehicle levels with
+    (sitl/evaluate.py scores so); a bias that *moves* between legs and turns is not absorbed,
+    and is one of the processes (σ_drift, τ_drift) with its mean over the log removed
+    (``D_b − (n_b/N) Σ D``: the mean over the log is the constant, harmless, part).
+    The joint fit's local-field anomalies are the exception: a constant pitch bias on one
+    heading reads exactly like an inclination anomaly, so for them the constant bias counts
+    (``bias_sigma_rad``, (U4) with τ = ∞ and no removal) — the anomaly gate then refuses what a
+    bias could have made.
+    The same errors also *bias* the fit (errors in variables: a noisy regressor attenuates its
+    slope, and the residual's curvature in the angle shifts its mean), at second order,
+    ``E g = Σ_i Σ_c v_c [(∂J_i/∂a_c)ᵀ ∂r_i/∂a_c + ½ J_iᵀ ∂²r_i/∂a_c²]`` with v_c the angle's
+    random variance; the fit is off by ``β = A⁻¹ E g`` on average, and the covariance is
+    taken as the mean square error, ``Σ_p + β βᵀ`` (added to M as ``E g E gᵀ``)          (U7)
+    — on a full turn in a moderate sea with the real EKF's errors this is what takes the local
+    field's inclination 0.1° off the chart (3σ of the variance alone).
+(d) The lag between magnetometer and attitude: its estimate's σ_τ, a constant error, moves the
+    residuals by ``−K_i ȧ_i δτ`` (ȧ the attitude's rate): ``M_lag = σ_τ² L Lᵀ``,
+    ``L = Σ_i J_iᵀ K_i ȧ_i``.
+
+The model-based part ``M_model = M_white + M_ref + M_lag`` (M_white: the residuals' white part,
+whose level σ_w is estimated from successive differences, which the slow errors hardly reach)
+and the data's ``M_data`` are each an honest estimate of M; their union is taken direction by
+direction,
+
+    M = M_model + [M_data − M_model]₊                                                (U5)
+
+(``[X]₊`` the positive part of a symmetric matrix), which is at least each of them: what the
+residuals show beyond the stated reference errors counts, and a stated error the residuals
+cannot show (absorbed by the fit) counts too.
+
+(e) Terms held at the prior (the current calibration) are not known to PINNED: they carry that
+    calibration's own error δs_h (its spread σ₀, the loose prior's), and the free terms follow
+    it, ``δs_f = −A_ff⁻¹ A_fh δs_h``:
+
+        Σ_ff = A_ff⁻¹ (M_ff + Π_f Σ₀f Π_f + A_fh Σ₀h A_hf) A_ff⁻¹,
+        Σ_fh = −A_ff⁻¹ A_fh Σ₀h,   Σ_hh = Σ₀h                                         (U6)
+
+Sizes are kept small: the sums run on an even subsample of at most HONEST_SAMPLES, each standing
+for ``thin`` samples (a correlated process's double sum scales by thin², a white one's by thin;
+(U3) is corrected for its white part accordingly).
+
+The effective number of independent samples is reported as ``n_eff = N tr(A₀⁻¹)/tr(Σ_p)``-like
+ratio: the white-noise covariance over the honest one (its inflation, ``inflation``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion import frames
+from companion.estimation.lag import MAX_STEP_S
+
+Array = NDArray[np.float64]
+HONEST_SAMPLES = 12_000  # the sums run on an even subsample of at most this many
+BIN_FRACTION = 8  # bins of τ/8 for a process of correlation time τ
+LAG_REACH = 6.0  # correlations beyond 6τ (e^-6 = 0.25 %) are left out
+BATCH_TAUS = 6.0  # batch means over batches of at least this many residual correlation times
+MIN_BATCH_S = 2.0
+MIN_BATCHES = 10
+ACF_BIN_S = 0.25  # the residuals' autocorrelation is taken on bins of this width
+ACF_REACH_S = 120.0
+DEG = np.pi / 180.0
+
+# Honest defaults, from real ArduPilot SITL in waves (ATTITUDE against SIMSTATE): roll error
+# std 0.15°, pitch 0.26°, correlation time about 8.5 s, means 0.21° / 0.10° (the constant bias).
+VERTICAL_ERROR_DEG = 0.25  # σB, roll and pitch
+REFERENCE_CORRELATION_S = 8.5
+VERTICAL_BIAS_DEG = 0.25  # the constant bias's σ (harmless to S, not to an anomaly)
+VERTICAL_DRIFT_DEG = 0.05  # how much that bias moves between legs and turns (σ)
+VERTICAL_DRIFT_S = 600.0  # ... on this time scale
+# The heading reference: white noise σ (--reference-error-deg) and a slow wander, by kind:
+# (its σ as a fraction of the stated σ, its correlation time). A dual-antenna GPS's multipath
+# wanders over a minute; a gyrocompass's settling and speed errors over ten; an EKF fusing a
+# trusted yaw follows its gyro bias between fixes.
+YAW_WANDER = {"gps-yaw": (0.5, 60.0), "gyrocompass": (1.0, 600.0), "attitude": (1.0, 30.0),
+              "none": (0.0, 0.0)}
+
+
+@dataclass(frozen=True)
+class GaussMarkov:
+    """One error process of an angle: σ (rad), correlation time (s; 0 white, inf constant),
+    and whether its mean over the log is taken out (a constant part absorbed harmlessly)."""
+
+    sigma_rad: float
+    correlation_s: float
+    mean_removed: bool = False
+
+
+@dataclass(frozen=True)
+class ReferenceErrors:
+    """What the reference attitude's errors are (stated by the user, honest defaults)."""
+
+    roll: tuple[GaussMarkov, ...] = ()
+    pitch: tuple[GaussMarkov, ...] = ()
+    yaw: tuple[GaussMarkov, ...] = ()
+    bias_sigma_rad: float = 0.0  # constant roll/pitch bias: counted for the anomalies only
+    lag_sigma_s: float = 0.0
+
+    @classmethod
+    def stated(cls, *, vertical_error_deg: float = VERTICAL_ERROR_DEG,
+               correlation_s: float = REFERENCE_CORRELATION_S,
+               vertical_bias_deg: float = VERTICAL_BIAS_DEG,
+               vertical_drift_deg: float = VERTICAL_DRIFT_DEG,
+               drift_s: float = VERTICAL_DRIFT_S, yaw_source: str = "attitude",
+               yaw_error_deg: float = 0.1, lag_sigma_s: float = 0.0) -> "ReferenceErrors":
+        """From the user's figures; the yaw's wander by the reference's kind (YAW_WANDER)."""
+        vertical = (GaussMarkov(vertical_error_deg * DEG, correlation_s),
+                    GaussMarkov(vertical_drift_deg * DEG, drift_s, mean_removed=True))
+        wander, wander_s = YAW_WANDER.get(yaw_source, YAW_WANDER["attitude"])
+        yaw = () if yaw_source == "none" else (
+            GaussMarkov(yaw_error_deg * DEG, 0.0),
+            GaussMarkov(wander * yaw_error_deg * DEG, wander_s))
+        return cls(vertical, vertical, yaw, vertical_bias_deg * DEG, lag_sigma_s)
+
+    @property
+    def vertical_sigma_deg(self) -> float:
+        """Per-sample σB of the roll/pitch that is not a constant bias (heading-errors paper
+        (13), (17)): the random part and the drift, the larger axis."""
+        return float(max(np.sqrt(sum(p.sigma_rad ** 2 for p in axis)) for axis in
+                         (self.roll, self.pitch)) / DEG) if self.roll or self.pitch else 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class Sensitivities:
+    """A fit at its solution, sample by sample (an even subsample, each standing for ``thin``).
+
+    jac: (n, R, P) ∂r/∂p of the weighted residuals; res: (n, R) weighted residuals;
+    by_angle: (n, R, 3) ∂r/∂(roll, pitch, yaw) rad; rate: (n, 3) rad/s of the attitude, or None.
+    """
+
+    t_s: Array
+    boot: NDArray[np.int64]
+    jac: Array
+    res: Array
+    by_angle: Array
+    rate: Array | None = None
+    thin: float = 1.0
+    jac_by_angle: Array | None = None  # (n, R, P, 3) ∂J/∂(roll, pitch, yaw): for (U7)
+    curvature: Array | None = None  # (n, R, 3) ∂²r/∂a²: for (U7)
+
+
+@dataclass(frozen=True, eq=False)
+class Honest:
+    covariance: Array  # (P, P) of U2/U6
+    white_covariance: Array  # (P, P) A⁻¹: what independent white residuals would give
+    residual_correlation_s: float  # τ_r from the residuals
+    batch_s: float  # the batch length of (U3)
+    anomaly_covariance: Array | None = None  # with the constant bias counted (see (b))
+
+    @property
+    def inflation(self) -> float:
+        """How much larger the honest variances are than white noise's, on average (the
+        samples count as N / inflation independent ones)."""
+        w = np.diag(self.white_covariance)
+        ok = w > 0
+        return float(np.mean(np.diag(self.covariance)[ok] / w[ok])) if np.any(ok) else 1.0
+
+
+def time_axis(t_s: ArrayLike, boot: ArrayLike, gap_s: float) -> Array:
+    """One time axis for all boots, each after the last with ``gap_s`` between (no error is
+    correlated across a reboot: the EKF starts again)."""
+    t = np.asarray(t_s, float)
+    boot = np.asarray(boot)
+    out = np.empty_like(t)
+    start = 0.0
+    for b in np.unique(boot) if len(boot) else []:
+        rows = boot == b
+        tb = t[rows]
+        out[rows] = tb - tb.min() + start
+        start += float(tb.max() - tb.min()) + gap_s
+    return out
+
+
+def _bin_sums(axis: Array, width_s: float, values: Array) -> tuple[Array, Array]:
+    """Sums of ``values`` (n, K) and counts in consecutive bins of ``width_s`` on ``axis``:
+    (nbins, K), (nbins,)."""
+    idx = np.floor((axis - axis.min()) / width_s).astype(np.int64)
+    nb = int(idx.max()) + 1
+    order = np.argsort(idx, kind="stable")
+    si = idx[order]
+    starts = np.flatnonzero(np.r_[True, si[1:] != si[:-1]])
+    sums = np.zeros((nb, values.shape[1]))
+    sums[si[starts]] = np.add.reduceat(values[order], starts, axis=0)
+    counts = np.zeros(nb)
+    counts[si[starts]] = np.diff(np.r_[starts, len(si)])
+    return sums, counts
+
+
+def _lagged_sum(d: Array, kernel: Array) -> Array:
+    """Σ_ℓ k_ℓ Σ_b (D_b D_{b+ℓ}ᵀ + D_{b+ℓ} D_bᵀ) (k_0 once): (K, K) from bin sums (nb, K)."""
+    out = kernel[0] * (d.T @ d)
+    for lag in range(1, min(len(kernel), len(d))):
+        c = d[:-lag].T @ d[lag:]
+        out += kernel[lag] * (c + c.T)
+    return out
+
+
+def process_meat(axis: Array, d: Array, process: GaussMarkov, thin: float) -> Array:
+    """(U4) for one process of one angle: d (n, P) the score's sensitivities to that angle."""
+    s2 = process.sigma_rad ** 2
+    if s2 == 0.0 or len(d) == 0:
+        return np.zeros((d.shape[1], d.shape[1]))
+    tau = process.correlation_s
+    if not np.isfinite(tau):  # constant: (Σ d)(Σ d)ᵀ
+        tot = d.sum(axis=0) * thin
+        return s2 * np.outer(tot, tot) * (0.0 if process.mean_removed else 1.0)
+    if tau <= 0.0:
+        return s2 * thin * (d.T @ d)
+    width = tau / BIN_FRACTION
+    sums, counts = _bin_sums(axis, width, d)
+    if process.mean_removed:
+        sums = sums - np.outer(counts / counts.sum(), sums.sum(axis=0))
+    kernel = np.exp(-np.arange(int(np.ceil(LAG_REACH * BIN_FRACTION)) + 1) / BIN_FRACTION)
+    return s2 * thin ** 2 * _lagged_sum(sums, kernel)
+
+
+def residual_correlation_s(axis: Array, res: Array) -> float:
+    """Correlation time of the residuals (n, R) on the time axis: the lag at which their
+    autocorrelation (bins of ACF_BIN_S, beyond the first bin's) has fallen by 1/e; 0 when
+    they are white at that resolution. (By FFT; empty bins count as gaps.)"""
+    sums, counts = _bin_sums(axis, ACF_BIN_S, res)
+    ok = counts > 0
+    if int(ok.sum()) < 8:
+        return 0.0
+    mean = np.where(ok[:, None], sums / np.maximum(counts, 1)[:, None], 0.0)
+    mean[ok] -= mean[ok].mean(axis=0)
+    reach = min(int(ACF_REACH_S / ACF_BIN_S), len(mean) - 1)
+    size = 1 << int(np.ceil(np.log2(2 * len(mean))))
+    spec = np.fft.rfft(mean, size, axis=0)
+    cross = np.fft.irfft(np.sum(spec * spec.conj(), axis=1).real, size)[:reach + 1]
+    pairs = np.fft.irfft(np.abs(np.fft.rfft(ok.astype(float), size)) ** 2, size)[:reach + 1]
+    acf = cross / np.maximum(pairs, 1.0)
+    if acf[0] <= 0.0:
+        return 0.0
+    acf = acf / acf[0]
+    first = acf[1]
+    if first < 0.1:  # white at ACF_BIN_S
+        return 0.0
+    below = np.flatnonzero(acf[1:] < first / np.e)
+    return float((below[0] + 1) * ACF_BIN_S) if len(below) else float(reach * ACF_BIN_S)
+
+
+def white_level(axis: Array, res: Array) -> Array:
+    """σ_w² (R,) of the residuals' white part, from successive differences (slow errors
+    cancel in them): var(r_i+1 − r_i) / 2 over steps shorter than a second."""
+    order = np.argsort(axis, kind="stable")
+    r, t = res[order], axis[order]
+    close = np.diff(t) < 1.0
+    if not np.any(close):
+        return np.mean(res ** 2, axis=0)
+    diff = np.diff(r, axis=0)[close]
+    return np.median(diff ** 2, axis=0) / (2.0 * 0.4549)  # median of χ²₁ is 0.4549
+
+
+def positive_part(x: Array) -> Array:
+    vals, vecs = np.linalg.eigh((x + x.T) / 2.0)
+    return (vecs * np.maximum(vals, 0.0)) @ vecs.T
+
+
+def score_covariance(s: Sensitivities, errors: ReferenceErrors
+                     ) -> tuple[Array, Array, float, float]:
+    """M of (U5), and the one with the constant bias counted too (the anomalies'), τ_r and the
+    batch length of (U3)."""
+    p = s.jac.shape[2]
+    longest = max([g.correlation_s for axis in (errors.roll, errors.pitch, errors.yaw)
+                   for g in axis if np.isfinite(g.correlation_s)] + [ACF_REACH_S])
+    axis = time_axis(s.t_s, s.boot, LAG_REACH * longest + 1.0)
+    sw2 = white_level(axis, s.res)
+    jw = (s.jac * np.sqrt(sw2)[None, :, None]).reshape(-1, p)
+    white_thin = jw.T @ jw
+    m_model = s.thin * white_thin
+    d = np.matmul(s.jac.transpose(0, 2, 1), s.by_angle)  # (n, P, 3): J_iᵀ K_i
+    for c, processes in enumerate((errors.roll, errors.pitch, errors.yaw)):
+        for proc in processes:
+            m_model += process_meat(axis, d[:, :, c], proc, s.thin)
+    if errors.lag_sigma_s > 0 and s.rate is not None:
+        lag = np.matmul(d, s.rate[:, :, None])[:, :, 0].sum(axis=0) * s.thin
+        m_model += errors.lag_sigma_s ** 2 * np.outer(lag, lag)
+    # (U3): batch means of the residuals' score
+    tau_r = residual_correlation_s(axis, s.res)
+    span = float(axis.max() - axis.min()) if len(axis) else 0.0
+    batch = max(BATCH_TAUS * tau_r, MIN_BATCH_S)
+    batch = max(min(batch, span / MIN_BATCHES), 1e-3)
+    g = np.matmul(s.jac.transpose(0, 2, 1), s.res[:, :, None])[:, :, 0]
+    sums, _ = _bin_sums(axis, batch, g)
+    m_data = s.thin ** 2 * (sums.T @ sums) - (s.thin ** 2 - s.thin) * white_thin
+    scale = np.sqrt(np.maximum(np.diag(m_model), 1e-300))
+    excess = positive_part((m_data - m_model) / np.outer(scale, scale)) * np.outer(scale, scale)
+    meat = m_model + excess  # (U5)
+    beta = eiv_bias(s, errors)
+    meat = meat + np.outer(beta, beta)  # (U7): A⁻¹ of it is the bias's β βᵀ
+    bias = np.zeros((p, p))
+    if errors.bias_sigma_rad > 0:
+        for c in (0, 1):
+            bias += process_meat(axis, d[:, :, c], GaussMarkov(errors.bias_sigma_rad, np.inf),
+                                 s.thin)
+    return meat, meat + bias, tau_r, batch
+
+
+def eiv_bias(s: Sensitivities, errors: ReferenceErrors) -> Array:
+    """E g (P,) of (U7): what the reference's random errors shift the score by on average."""
+    p = s.jac.shape[2]
+    if s.jac_by_angle is None or s.curvature is None:
+        return np.zeros(p)
+    out = np.zeros(p)
+    for c, processes in enumerate((errors.roll, errors.pitch, errors.yaw)):
+        v = sum(g.sigma_rad ** 2 for g in processes)
+        if v == 0.0:
+            continue
+        out += v * (np.einsum("nrp,nr->p", s.jac_by_angle[..., c], s.by_angle[:, :, c])
+                    + 0.5 * np.einsum("nrp,nr->p", s.jac, s.curvature[:, :, c]))
+    return out * s.thin
+
+
+def sandwich(info: Array, meat: Array, prior_precision: Array | None = None,
+             prior_spread: Array | None = None) -> Array:
+    """(U2) with held terms (U6). ``info``: A of (U1), the fit's own normal matrix with its
+    prior; ``prior_precision`` (P,) Π as the fit used it; ``prior_spread`` (P,) the σ of the
+    prior mean's real error (a held term's Π is huge, its spread the loose prior's)."""
+    n = len(info)
+    pi = np.zeros(n) if prior_precision is None else np.asarray(prior_precision, float)
+    spread = np.full(n, np.inf) if prior_spread is None else np.asarray(prior_spread, float)
+    with np.errstate(divide="ignore"):
+        held = np.isfinite(spread) & (pi * np.where(np.isfinite(spread), spread, 0.0) ** 2
+                                       > 1e6)  # Π σ₀² ≫ 1: pinned
+    f, h = ~held, held
+    cov = np.zeros((n, n))
+    a_ff = info[np.ix_(f, f)]
+    inv = _pinv(a_ff)
+    s0f = np.where(np.isfinite(spread[f]), spread[f], 0.0)
+    pf = np.where(np.isfinite(spread[f]), pi[f], 0.0)  # the prior's own error, free terms
+    inner = meat[np.ix_(f, f)] + np.diag((pf * s0f) ** 2)
+    if np.any(h):
+        a_fh = info[np.ix_(f, h)]
+        s0h = np.diag(spread[h] ** 2)
+        inner = inner + a_fh @ s0h @ a_fh.T
+        cov[np.ix_(f, h)] = -inv @ a_fh @ s0h
+        cov[np.ix_(h, f)] = cov[np.ix_(f, h)].T
+        cov[np.ix_(h, h)] = s0h
+    cov[np.ix_(f, f)] = inv @ inner @ inv
+    return (cov + cov.T) / 2.0
+
+
+def _pinv(m: Array) -> Array:
+    from companion.estimation.fit import stable_inverse  # fit builds on this module
+    return stable_inverse(m)
+
+
+def honest(s: Sensitivities, errors: ReferenceErrors, info: Array,
+           prior_precision: Array | None = None, prior_spread: Array | None = None) -> Honest:
+    """The honest covariance (U2)-(U6) of a fit at its solution."""
+    meat, with_bias, tau_r, batch = score_covariance(s, errors)
+    cov = sandwich(info, meat, prior_precision, prior_spread)
+    anomaly = sandwich(info, with_bias, prior_precision, prior_spread) \
+        if errors.bias_sigma_rad > 0 else cov
+    return Honest(cov, _pinv(info), tau_r, batch, anomaly)
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """The samples' times and reference attitude (N,), the chart field (N, 3) NED mG, and the
+    reference's stated errors: what a fit needs besides its residuals to be honest."""
+
+    t_s: Array
+    boot: NDArray[np.int64]
+    roll_rad: Array
+    pitch_rad: Array
+    yaw_rad: Array
+    field_ned_mG: Array
+    errors: ReferenceErrors
+
+
+def linear_fit_honest(motion: Motion, rows: Array, idx: NDArray[np.intp], thin: float,
+                      res_mG: Array, gain: Array, sigma_mG: Array, info: Array,
+                      prior_precision: Array | None, prior_spread: Array | None) -> Honest:
+    """:func:`honest` for a fit whose prediction of sample i's reading is linear in p with
+    rows ``rows`` (n, 3, P), ``raw_i ≈ T_i + rows_i p`` (the Poisson fit: ``rows_i[j, 4j:4j+4]
+    = [T_i; 1]``; the joint fit adds the anomalies' K_i). ``idx``: the samples (of ``motion``)
+    the rows are of, each standing for ``thin``; ``res_mG`` (n, 3) the residuals there;
+    ``gain`` I + F; ``sigma_mG`` (3,) the noise the fit weighted the axes by. The residual
+    moves with the attitude as ``−(I + F) ∂T/∂a`` (the reading does not)."""
+    m = motion
+    d_t, d2_t = attitude_derivatives(m.field_ned_mG[idx], m.roll_rad[idx], m.pitch_rad[idx],
+                                      m.yaw_rad[idx])  # (n, 3, 3) twice
+    inv_s = 1.0 / np.asarray(sigma_mG, float)
+    by_angle = -np.einsum("jk,nkc->njc", gain, d_t) * inv_s[None, :, None]
+    curvature = -np.einsum("jk,nkc->njc", gain, d2_t) * inv_s[None, :, None]
+    n, _, p = rows.shape
+    jac_by_angle = np.zeros((n, 3, p, 3))  # the rows' T moves with the attitude
+    for j in range(3):
+        jac_by_angle[:, j, 4 * j:4 * j + 3, :] = -d_t * inv_s[j]
+    rate = attitude_rate(m, idx)
+    sens = Sensitivities(m.t_s[idx], m.boot[idx], -rows * inv_s[None, :, None],
+                         res_mG * inv_s[None, :], by_angle, rate, thin, jac_by_angle, curvature)
+    return honest(sens, m.errors, info, prior_precision, prior_spread)
+
+
+def attitude_derivatives(field_ned_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike,
+                         yaw_rad: ArrayLike, step_rad: float = 1e-4) -> tuple[Array, Array]:
+    """∂T/∂(roll, pitch, yaw) and ∂²T/∂a² (n, 3, 3) of the earth field in the body
+    (frames.earth_to_body), by central differences: [:, :, c] is the derivative by angle c."""
+    ned = np.asarray(field_ned_mG, float)
+    angles = [np.nan_to_num(np.asarray(a, float)) for a in (roll_rad, pitch_rad, yaw_rad)]
+    first = np.empty(angles[0].shape + (3, 3))
+    second = np.empty_like(first)
+    mid = frames.earth_to_body(ned, *angles)
+    for c in range(3):
+        up = frames.earth_to_body(ned, *[a + (step_rad if k == c else 0.0)
+                                         for k, a in enumerate(angles)])
+        dn = frames.earth_to_body(ned, *[a - (step_rad if k == c else 0.0)
+                                         for k, a in enumerate(angles)])
+        first[..., c] = (up - dn) / (2.0 * step_rad)
+        second[..., c] = (up - 2.0 * mid + dn) / step_rad ** 2
+    return first, second
+
+
+def attitude_rate(motion: Motion, idx: NDArray[np.intp]) -> Array:
+    """(n, 3) rad/s of the reference attitude at the samples ``idx``, by central differences
+    with their neighbours (0 where there are none: a gap, a reboot, an end)."""
+    m = motion
+    n = len(m.t_s)
+    lo, hi = np.clip(idx - 1, 0, n - 1), np.clip(idx + 1, 0, n - 1)
+    dt = m.t_s[hi] - m.t_s[lo]
+    ok = (m.boot[hi] == m.boot[lo]) & (dt > 0) & (dt < 2 * MAX_STEP_S) & (hi > lo)
+    rpy = np.stack([m.roll_rad, m.pitch_rad, m.yaw_rad], axis=1)
+    rate = np.where(ok[:, None], (rpy[hi] - rpy[lo]) / np.where(ok, dt, 1.0)[:, None], 0.0)
+    return np.nan_to_num(rate)  # no yaw (the yaw-free solve): no yaw rate
+
+
+def thin_rows(n: int, limit: int = HONEST_SAMPLES) -> tuple[NDArray[np.intp], float]:
+    """An even subsample of ``n`` rows of at most ``limit``, and how many each stands for."""
+    step = max(1, int(np.ceil(n / limit)))
+    idx = np.arange(0, n, step)
+    return idx, n / max(len(idx), 1)
+
+
+__all__ = ["GaussMarkov", "Honest", "Motion", "linear_fit_honest", "ReferenceErrors", "Sensitivities", "attitude_derivatives",
+           "attitude_rate", "honest", "sandwich", "score_covariance", "thin_rows"]

@@ -1,0 +1,167 @@
+"""The honest covariance (companion/estimation/uncertainty.py) against truth.
+
+The data are made here (tests/helpers/reference.py), not by the built-in simulator: a ship's
+motion, a Poisson truth, and a reference attitude whose roll/pitch errors are those of a real
+EKF in waves (Gauss-Markov, τ 8.5 s, σ 0.15° / 0.26°, biases 0.21° / 0.10° with a slow drift),
+with a yaw reference's noise and wander. The delivered heading error is scored on fresh headings
+and tilts (sitl.evaluate's scoring, levelled with the vehicle's own biased roll and pitch).
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion import frames
+from companion.estimation import uncertainty
+from companion.estimation.fit import Prior, fit_poisson
+from companion.estimation.observability import observability
+from companion.model import PoissonModel
+from companion.pipeline import Reference, Settings, calibrate_samples
+from tests.helpers.reference import Errors, delivered_deg, gauss_markov, ship
+
+TRUSTED = Reference("attitude", False, 2, "EKF yaw from GPS (test)")
+N = 24_000  # 20 minutes at 20 Hz
+
+
+def calibrated(s, settings=Settings()):
+    return calibrate_samples([s], {}, settings, 2026.5, TRUSTED).compasses[0]
+
+
+# --- the pieces ---------------------------------------------------------------------------
+
+def test_residual_correlation_time_is_read_from_the_residuals():
+    rng = np.random.default_rng(4)
+    t = np.arange(30_000) / 20.0
+    slow = np.degrees(gauss_markov(rng, t, 1.0, 8.5))
+    white = rng.normal(0.0, 1.0, (len(t), 2))
+    tau = uncertainty.residual_correlation_s(t, np.stack([slow, slow], 1) + 0.3 * white)
+    assert 0.8 * 8.5 <= tau <= 1.25 * 8.5
+    assert uncertainty.residual_correlation_s(t, white) == 0.0
+
+
+def test_block_sums_give_the_double_sum_of_a_gauss_markov_process():
+    """(U4) by bins of τ/8 and lag sums against the exact Σ_i Σ_k d_i d_kᵀ σ² e^(−|Δt|/τ)."""
+    rng = np.random.default_rng(1)
+    t = np.sort(rng.uniform(0.0, 300.0, 1500))
+    d = np.stack([np.sin(t / 7.0), np.cos(t / 3.0) + 0.2, rng.normal(0, 1, len(t))], 1)
+    proc = uncertainty.GaussMarkov(0.01, 8.5)
+    exact = 0.01 ** 2 * d.T @ np.exp(-np.abs(t[:, None] - t[None, :]) / 8.5) @ d
+    fast = uncertainty.process_meat(t, d, proc, 1.0)
+    scale = np.sqrt(np.outer(np.diag(exact), np.diag(exact)))
+    assert np.abs(fast - exact).max() / scale.max() < 0.08
+    white = uncertainty.process_meat(t, d, uncertainty.GaussMarkov(0.01, 0.0), 1.0)
+    assert white == pytest.approx(0.01 ** 2 * d.T @ d)
+
+
+def test_a_held_term_costs_what_its_spread_drags_the_free_one_by():
+    """(U6) on two parameters: the free one moves by −A_fh/A_ff per unit of the held one's
+    error; with meat M and held spread σ₀: var_f = (M_ff + A_fh² σ₀²)/A_ff²."""
+    info = np.array([[4.0, 1.5], [1.5, 1e12]])  # the held one pinned in the fit
+    meat = np.array([[4.0, 1.0], [1.0, 2.0]])
+    cov = uncertainty.sandwich(info, meat, np.array([0.0, 1e12]), np.array([np.inf, 0.3]))
+    assert cov[0, 0] == pytest.approx((4.0 + 1.5 ** 2 * 0.09) / 16.0)
+    assert cov[1, 1] == pytest.approx(0.09)
+    assert cov[0, 1] == pytest.approx(-1.5 / 4.0 * 0.09)
+
+
+# --- correlated residuals: the prediction holds -------------------------------------------
+
+def test_prediction_holds_on_ekf_like_reference_errors():
+    """A full turn, ±6.7° roll, 47°N, EKF-like reference errors, four voyages: the predicted
+    1σ is the RMS over voyages, so the RMS delivered is within 2× of the RMS predicted and no
+    voyage beyond 3× — where the white-noise covariance over-claims more than 3× on each."""
+    delivered, predicted = [], []
+    for seed in range(4):
+        s, truth = ship(n=N, seed=seed, turn_deg=360.0)
+        r = calibrated(s)
+        assert r.status == "ok"
+        delivered.append(delivered_deg(r.fit.model, truth))
+        predicted.append(r.observability.predicted_heading_error_deg)
+        # the old figure: white independent samples (the test fails without the honest one)
+        t = frames.earth_to_body(s.field_ned_mG, s.roll_rad, s.pitch_rad, s.yaw_rad)
+        white = fit_poisson(t, s.raw_mG, prior=Prior.loose(PoissonModel.identity()))
+        old = observability(white, s.field_ned_mG[0], s.yaw_rad, s.roll_rad, s.pitch_rad, 1.0)
+        assert delivered[-1] > 3.0 * old.predicted_heading_error_deg
+        assert r.fit.honest is not None
+        assert 6.0 <= r.fit.honest.residual_correlation_s <= 14.0  # the EKF's 8.5 s, seen
+    d, p = np.array(delivered), np.array(predicted)
+    ratio = float(np.sqrt(np.mean(d ** 2) / np.mean(p ** 2)))
+    assert 0.5 <= ratio <= 2.0, (d, p)
+    assert np.all(d / p <= 3.0) and np.all(d / p >= 1.0 / 3.0), (d, p)
+
+
+def test_a_perfect_reference_stated_as_such_is_not_penalised():
+    """Stated errors are inputs: a reference stated (and made) exact gives back the
+    magnetometer-limited figure, and it still holds."""
+    exact = Errors(roll_sigma_deg=0, pitch_sigma_deg=0, drift_deg=0, yaw_noise_deg=0,
+                   yaw_wander_deg=0)
+    s, truth = ship(n=N, seed=3, turn_deg=360.0, errors=exact)
+    r = calibrated(s, Settings(vertical_error_deg=1e-6, vertical_drift_deg=0.0,
+                               reference_heading_error_deg=1e-6))
+    delivered = delivered_deg(r.fit.model, truth)
+    predicted = r.observability.predicted_heading_error_deg
+    assert predicted < 0.05  # magnetometer noise only (the honest default gives ~0.12°)
+    assert predicted / 2.5 <= delivered <= 2.0 * predicted, (delivered, predicted)
+
+
+# --- refusal from geometry, not from noise ------------------------------------------------
+
+@pytest.mark.parametrize("noise_mG", [1.5, 0.05])
+def test_roll_at_one_heading_is_refused_however_quiet_the_magnetometer(noise_mG):
+    """±10° roll, pitch ±0.1°, a few degrees of yaw wander, at one heading (the issue's case):
+    refused (insufficient: exit 3) with the missing motion in words, at any magnetometer
+    noise; and rightly so — the delivered error is large."""
+    s, truth = ship(n=N, seed=5, turn_deg=0.0, roll_deg=10.0, pitch_deg=0.1,
+                    yaw_wander_true_deg=2.0, noise_mG=noise_mG,
+                    errors=Errors(roll_sigma_deg=0.05, pitch_sigma_deg=0.05, tau_s=0.05,
+                                  roll_bias_deg=0.0, pitch_bias_deg=0.0, drift_deg=0.0,
+                                  yaw_wander_deg=0.0))
+    r = calibrated(s)
+    assert r.status == "insufficient"
+    words = " ".join(r.observability.missing_motion)
+    assert "turn through at least 90°" in words and "pitch as well as roll" in words
+    assert delivered_deg(r.fit.model, truth) > 1.0
+
+
+def test_partial_turn_says_turn_further():
+    s, _ = ship(n=N, seed=6, turn_deg=60.0, roll_deg=3.0, pitch_deg=1.0)
+    r = calibrated(s, Settings(max_predicted_error_deg=0.05))
+    assert r.status == "insufficient"
+    assert any("turn" in w for w in r.observability.missing_motion)
+
+
+def test_terms_the_motion_does_not_show_are_counted_in_the_prediction():
+    """A calm turn (±1.5° roll): the terms multiplying the vertical field are not seen; they
+    stay near the current calibration, and what that costs is in the prediction, which holds."""
+    s, truth = ship(n=N, seed=7, turn_deg=360.0, roll_deg=1.5, pitch_deg=0.7)
+    r = calibrated(s)
+    assert {"c", "f"} <= set(r.fit.kept)
+    delivered = delivered_deg(r.fit.model, truth)
+    predicted = r.observability.predicted_heading_error_deg
+    assert predicted / 2.0 <= delivered <= 2.0 * predicted, (delivered, predicted)
+
+
+# --- the local field only where the motion separates it ------------------------------------
+
+@pytest.mark.parametrize("case", ["calm_turn", "two_axis_fixed_heading", "moderate_turn"])
+def test_no_anomaly_is_invented_from_reference_errors(case):
+    kw = {"calm_turn": dict(turn_deg=360.0, roll_deg=2.0, pitch_deg=1.0),
+          "two_axis_fixed_heading": dict(turn_deg=0.0, roll_deg=10.0, pitch_deg=4.0),
+          "moderate_turn": dict(turn_deg=360.0)}[case]
+    for seed in (11, 12):
+        s, _ = ship(n=N, seed=seed, **kw)
+        r = calibrated(s)
+        assert r.anomaly.estimated == (), (case, seed, r.anomaly)
+
+
+def test_an_anomaly_is_found_when_the_reference_is_good_enough_to_show_it():
+    """0.6° of inclination off the chart, a full turn, a reference with white 0.03° errors
+    stated as such: the anomaly is taken and within 3σ of the truth."""
+    good = Errors(roll_sigma_deg=0.03, pitch_sigma_deg=0.03, tau_s=0.05, drift_deg=0.0,
+                  yaw_wander_deg=0.0, yaw_noise_deg=0.05)
+    s, _ = ship(n=N, seed=8, turn_deg=360.0, errors=good, inclination_anomaly_deg=0.6)
+    r = calibrated(s, Settings(vertical_error_deg=0.03, reference_correlation_s=0.0,
+                               vertical_drift_deg=0.0, reference_heading_error_deg=0.05))
+    assert "inclination" in r.anomaly.estimated
+    assert abs(r.anomaly.inclination_deg - 0.6) <= 3.0 * r.anomaly.inclination_sigma_deg
