@@ -262,7 +262,9 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
     unseen = [t for t, seen in fit.estimated(OBSERVED_RATIO).items() if not seen]
     if unseen:  # a kept term is only as good as the current calibration: its covariance
         # counts that calibration's own error and what it drags the free terms by (U6); both
-        # covariances honest, the terms are held only where holding predicts better
+        # covariances honest, the terms are held only where holding predicts better — with a
+        # heading reference; the yaw-free solve always holds them (its loose solution can run
+        # far along what no heading shows, beyond what a linear covariance can say)
         loose, loose_anomaly = fit, anomaly
         held = replace(solve(prior.pinning(unseen)), prior=prior, kept=tuple(unseen))
 
@@ -272,7 +274,7 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
                                  ).predicted_heading_error_deg
 
         fit = held
-        if predicted(loose, loose_anomaly) < predicted(held, anomaly):  # near it, not at it
+        if reference.measured and predicted(loose, loose_anomaly) < predicted(held, anomaly):
             fit, anomaly = replace(loose, kept=tuple(unseen)), loose_anomaly
     if anomaly.estimated:  # from here on the samples carry the local field
         s = replace(s, field_ned_mG=anomaly.apply(s.field_ned_mG))

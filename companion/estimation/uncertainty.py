@@ -173,8 +173,7 @@ class Sensitivities:
     by_angle: Array
     rate: Array | None = None
     thin: float = 1.0
-    jac_by_angle: Array | None = None  # (n, R, P, 3) ∂J/∂(roll, pitch, yaw): for (U7)
-    curvature: Array | None = None  # (n, R, 3) ∂²r/∂a²: for (U7)
+    eiv_score: Array | None = None  # (P, 3) E g of (U7) per unit variance of each angle
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,9 +307,20 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
     white_thin = jw.T @ jw
     m_model = s.thin * white_thin
     d = np.matmul(s.jac.transpose(0, 2, 1), s.by_angle)  # (n, P, 3): J_iᵀ K_i
+    groups: dict[tuple[float, bool], list[tuple[int, float]]] = {}
     for c, processes in enumerate((errors.roll, errors.pitch, errors.yaw)):
         for proc in processes:
-            m_model += process_meat(axis, d[:, :, c], proc, s.thin)
+            if proc.sigma_rad > 0:
+                groups.setdefault((proc.correlation_s, proc.mean_removed), []).append(
+                    (c, proc.sigma_rad))
+    for (tau, removed), members in groups.items():  # angles sharing a process: one binning
+        cs = sorted({c for c, _ in members})
+        both = process_meat(axis, d[:, :, cs].reshape(len(d), -1),
+                            GaussMarkov(1.0, tau, removed), s.thin)
+        k = len(cs)
+        for c, sigma in members:
+            at = cs.index(c)
+            m_model += sigma ** 2 * both[at::k, at::k]  # angles' errors are independent
     if errors.lag_sigma_s > 0 and s.rate is not None:
         lag = np.matmul(d, s.rate[:, :, None])[:, :, 0].sum(axis=0) * s.thin
         m_model += errors.lag_sigma_s ** 2 * np.outer(lag, lag)
@@ -335,19 +345,22 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
     return meat, meat + bias, tau_r, batch
 
 
+def eiv_score(jac: Array, by_angle: Array, jac_by_angle: Array, curvature: Array) -> Array:
+    """(P, 3): ``Σ_i (∂J_i/∂a_c)ᵀ ∂r_i/∂a_c + ½ J_iᵀ ∂²r_i/∂a_c²`` of (U7), from ``jac`` (n, R, P),
+    ``by_angle`` and ``curvature`` (n, R, 3) and ``jac_by_angle`` (n, R, P, 3)."""
+    n, r, p = jac.shape
+    first = np.einsum("nrpc,nrc->pc", jac_by_angle, by_angle)
+    return first + 0.5 * jac.reshape(n * r, p).T @ curvature.reshape(n * r, 3)
+
+
 def eiv_bias(s: Sensitivities, errors: ReferenceErrors) -> Array:
     """E g (P,) of (U7): what the reference's random errors shift the score by on average."""
     p = s.jac.shape[2]
-    if s.jac_by_angle is None or s.curvature is None:
+    if s.eiv_score is None:
         return np.zeros(p)
-    out = np.zeros(p)
-    for c, processes in enumerate((errors.roll, errors.pitch, errors.yaw)):
-        v = sum(g.sigma_rad ** 2 for g in processes)
-        if v == 0.0:
-            continue
-        out += v * (np.einsum("nrp,nr->p", s.jac_by_angle[..., c], s.by_angle[:, :, c])
-                    + 0.5 * np.einsum("nrp,nr->p", s.jac, s.curvature[:, :, c]))
-    return out * s.thin
+    v = np.array([sum(g.sigma_rad ** 2 for g in axis)
+                  for axis in (errors.roll, errors.pitch, errors.yaw)])
+    return s.eiv_score @ v * s.thin
 
 
 def sandwich(info: Array, meat: Array, prior_precision: Array | None = None,
@@ -421,15 +434,17 @@ def linear_fit_honest(motion: Motion, rows: Array, idx: NDArray[np.intp], thin: 
     d_t, d2_t = attitude_derivatives(m.field_ned_mG[idx], m.roll_rad[idx], m.pitch_rad[idx],
                                       m.yaw_rad[idx])  # (n, 3, 3) twice
     inv_s = 1.0 / np.asarray(sigma_mG, float)
-    by_angle = -np.einsum("jk,nkc->njc", gain, d_t) * inv_s[None, :, None]
-    curvature = -np.einsum("jk,nkc->njc", gain, d2_t) * inv_s[None, :, None]
+    by_angle = -np.matmul(gain, d_t) * inv_s[None, :, None]
+    curvature = -np.matmul(gain, d2_t) * inv_s[None, :, None]
     n, _, p = rows.shape
-    jac_by_angle = np.zeros((n, 3, p, 3))  # the rows' T moves with the attitude
+    jac = -rows * inv_s[None, :, None]
+    # (U7): the rows' T moves with the attitude, ∂J_i/∂a_c = −∂T_i/∂a_c / σ_j in block j
+    score = 0.5 * jac.reshape(3 * n, p).T @ curvature.reshape(3 * n, 3)
     for j in range(3):
-        jac_by_angle[:, j, 4 * j:4 * j + 3, :] = -d_t * inv_s[j]
+        score[4 * j:4 * j + 3] -= np.einsum("nkc,nc->kc", d_t, by_angle[:, j, :]) * inv_s[j]
     rate = attitude_rate(m, idx)
-    sens = Sensitivities(m.t_s[idx], m.boot[idx], -rows * inv_s[None, :, None],
-                         res_mG * inv_s[None, :], by_angle, rate, thin, jac_by_angle, curvature)
+    sens = Sensitivities(m.t_s[idx], m.boot[idx], jac, res_mG * inv_s[None, :], by_angle, rate,
+                         thin, score)
     return honest(sens, m.errors, info, prior_precision, prior_spread)
 
 

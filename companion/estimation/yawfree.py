@@ -310,22 +310,31 @@ def _honest(motion: uncertainty.Motion, idx: NDArray[np.intp], keep: NDArray[np.
     res, jac = _evaluate(p, sub, cols, scale)
     n = len(sub)
     roll, pitch = motion.roll_rad[idx[at]], motion.pitch_rad[idx[at]]
-    by_angle = np.zeros((n, 2, 3))
-    step = 1e-5
+    unit = 1.0 / (scale * sig)  # to units of each row's robust σ, as the information's
+
+    def rows(j: Array) -> Array:  # (P, 2n) -> (n, 2, P) in those units
+        return j.reshape(len(p), 2, n).transpose(2, 1, 0) * unit[None, :, None]
+
+    by_angle, curvature = np.zeros((n, 2, 3)), np.zeros((n, 2, 3))
+    jac_by_angle = np.zeros((n, 2, len(p), 3))
+    step = 1e-4
     for c in (0, 1):
         moved = []
         for sign in (1.0, -1.0):
             r, q = roll + sign * step * (c == 0), pitch + sign * step * (c == 1)
             lv = frames.euler_to_dcm(r, q, np.zeros(n)).transpose(1, 2, 0)
             moved.append(_evaluate(p, _Samples(sub.raw, np.ascontiguousarray(lv), sub.z, sub.h),
-                                   cols, scale)[0])
-        by_angle[:, :, c] = ((moved[0] - moved[1]) / (2 * step)).reshape(2, n).T
-    unit = 1.0 / (scale * sig)  # to units of each row's robust σ, as the information's
-    jac_rows = (jac / scale).reshape(len(p), 2, n).transpose(2, 1, 0) / sig[None, :, None]
+                                   cols, scale))
+        (r_up, j_up), (r_dn, j_dn) = moved
+        by_angle[:, :, c] = ((r_up - r_dn) / (2 * step)).reshape(2, n).T * unit
+        curvature[:, :, c] = ((r_up - 2 * res + r_dn) / step ** 2).reshape(2, n).T * unit
+        jac_by_angle[..., c] = rows((j_up - j_dn) / (2 * step))
+    jac_rows = rows(jac)
     sens = uncertainty.Sensitivities(
         motion.t_s[idx[at]], motion.boot[idx[at]], jac_rows,
-        res.reshape(2, n).T * unit[None, :], by_angle * unit[None, :, None],
-        uncertainty.attitude_rate(motion, idx[at]), thin * more)
+        res.reshape(2, n).T * unit[None, :], by_angle,
+        uncertainty.attitude_rate(motion, idx[at]), thin * more,
+        uncertainty.eiv_score(jac_rows, by_angle, jac_by_angle, curvature))
     return uncertainty.honest(sens, motion.errors, info, prior_precision, prior_spread)
 
 
