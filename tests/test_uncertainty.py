@@ -165,3 +165,16 @@ def test_an_anomaly_is_found_when_the_reference_is_good_enough_to_show_it():
                                vertical_drift_deg=0.0, reference_heading_error_deg=0.05))
     assert "inclination" in r.anomaly.estimated
     assert abs(r.anomaly.inclination_deg - 0.6) <= 3.0 * r.anomaly.inclination_sigma_deg
+
+
+def test_without_a_heading_reference_one_heading_is_refused():
+    """The yaw-free solve on one heading (two-axis rolling): what no heading shows is held at
+    the current calibration and its cost counted: refused, where the white-noise figure of the
+    loose solve said well under 1° (and the truth is far worse)."""
+    s, truth = ship(n=N, seed=9, turn_deg=0.0, roll_deg=10.0, pitch_deg=4.0)
+    r = calibrate_samples([s], {}, Settings(), 2026.5,
+                          Reference("none", False, 1, "yaw-free (test)")).compasses[0]
+    assert r.status == "insufficient"
+    assert r.fit.kept
+    assert any("turn through at least 90°" in w for w in r.observability.missing_motion)
+    assert delivered_deg(r.fit.model, truth) > 1.0

@@ -129,7 +129,8 @@ class PoissonFit:
     weights: Array  # (N,) final weights (0 = rejected as an outlier)
     outliers: int
     prior: Prior | None = None
-    kept: tuple[str, ...] = ()  # terms held at the prior (the current calibration)
+    kept: tuple[str, ...] = ()  # terms the motion does not show: held at the prior (the
+    # current calibration), or left near it under the loose prior where that predicts better
     honest: uncertainty.Honest | None = None  # how the covariance was made, when honest
 
     @property

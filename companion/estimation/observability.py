@@ -8,11 +8,14 @@ tilts seen (first order):
     ψ̂ = heading(B̂),  B̂ = (I+F)⁻¹ (T' − M),  δB̂ ≈ −(I+F)⁻¹ (δF T + δM)
     δψ = J δB̂,  J = [h_y, −h_x, 0] L / H²     (L levels the body vector, h = L B)
 
-and σψ² = ∇ᵀ Σ ∇ with ∇ = g ⊗ [T;1], g = J (I+F)⁻¹ and Σ the covariance of S = [F | M]
-(block-diagonal for the attitude-reference fit, full for the yaw-free one).
+and σψ² = ∇ᵀ Σ ∇ with ∇ = g ⊗ [T;1], g = J (I+F)⁻¹ and Σ the covariance of S = [F | M] —
+the fit's honest one (uncertainty.py: correlated residuals, the reference's roll/pitch/yaw
+errors and their bias in the fit, the lag, the terms held at the current calibration), so that
+this one number holds at sea, and is the same in every output.
 
 The per-sample budget is the heading-errors paper's (17): σψ² = σk²/H² + σB² tan²θ, with the
-component noise σk from the fit's residuals and the vertical (roll/pitch) error σB configured.
+component noise σk from the fit's residuals and the vertical (roll/pitch) error σB as stated
+(its random part and drift: uncertainty.ReferenceErrors.vertical_sigma_deg).
 """
 
 from __future__ import annotations
