@@ -20,6 +20,10 @@ from sitl import evaluate
 from sitl.scenario import AttitudeErrorConfig
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+# what a user with a perfect reference says of it (the prediction follows what is stated)
+PERFECT_REFERENCE = ("--vertical-error-deg", "0.001", "--reference-correlation-s", "0",
+                     "--vertical-drift-deg", "0", "--vertical-bias-deg", "0",
+                     "--reference-error-deg", "0.001")
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +41,8 @@ def runs(tmp_path_factory):
             if perfect:
                 sc = dataclasses.replace(sc, attitude_error=AttitudeErrorConfig.perfect())
             truth = sitl.generate_tlog(sc, tlog, sc.duration_s, seed=7)  # each scenario's own
-            code = cli.main(["replay", str(tlog), "--out", str(d / "out"), "-q", *extra])
+            code = cli.main(["replay", str(tlog), "--out", str(d / "out"), "-q", *extra,
+                             *(PERFECT_REFERENCE if perfect else ())])
             cache[key] = (truth, d / "out", code)
         return cache[key]
 
@@ -99,8 +104,6 @@ def test_spikes_are_rejected_and_counted(runs):
     assert 0.005 * n <= fit["samples_rejected"]["outliers"] <= 0.02 * n
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14.3: with the reference's errors as an EKF has "
-                   "them, roll at one heading is accepted; refusal from geometry is being built")
 def test_roll_only_at_fixed_heading_is_refused(runs, capsys):
     truth, out, code = runs("roll_only_fixed_heading")
     assert code == 3
@@ -226,7 +229,8 @@ def test_round_trip_through_the_simulator(runs, tmp_path):
     sc = dataclasses.replace(sc, params={**sc.params, **read_param_file(out / "calibration.param")})
     tlog = tmp_path / "again.tlog"
     sitl.generate_tlog(sc, tlog, sc.duration_s, seed=8)
-    assert cli.main(["replay", str(tlog), "--out", str(tmp_path / "o"), "-q"]) == 0
+    assert cli.main(["replay", str(tlog), "--out", str(tmp_path / "o"), "-q",
+                     *PERFECT_REFERENCE]) == 0
     again = json.loads((tmp_path / "o" / "calibration.json").read_text())
     first = {c["index"]: c for c in json.loads((out / "calibration.json").read_text())["compasses"]}
     for c in again["compasses"]:
@@ -275,7 +279,8 @@ def test_dataflash_log_calibrates_like_the_tlog(runs, tmp_path):
     log = read_log(Path(truth["tlog"]))
     bin_path = tmp_path / "00000001.BIN"
     write_bin_like(log, bin_path)
-    assert cli.main(["replay", str(bin_path), "--out", str(tmp_path / "o"), "-q"]) == 0
+    assert cli.main(["replay", str(bin_path), "--out", str(tmp_path / "o"), "-q",
+                     *PERFECT_REFERENCE]) == 0
     cal = json.loads((tmp_path / "o" / "calibration.json").read_text())
     assert [c["index"] for c in cal["compasses"]] == [1, 2]
     for index, value in after_rms(truth, tmp_path / "o").items():
@@ -293,7 +298,8 @@ def test_an_80_ms_lag_is_estimated_and_costs_nothing(tmp_path):
     for name, extra in (("estimated", []), ("ignored", ["--lag-s", "0"]),
                         ("known", ["--lag-s", "0.08"])):
         out = tmp_path / name
-        assert cli.main(["replay", str(tlog), "--out", str(out), "-q", *extra]) == 0
+        assert cli.main(["replay", str(tlog), "--out", str(out), "-q", *extra,
+                         *PERFECT_REFERENCE]) == 0
         results[name] = (json.loads((out / "calibration.json").read_text()), after_rms(truth, out))
     for c in results["estimated"][0]["compasses"]:
         assert c["fit"]["lag_s"] == pytest.approx(0.08, abs=0.003)
@@ -316,7 +322,7 @@ def test_a_lag_under_a_compass_derived_yaw_is_estimated_by_the_vertical(tmp_path
         truth = sitl.generate_tlog(dataclasses.replace(base, lag_s=lag_s), tlog, base.duration_s,
                                    seed=seed)
         out = tmp_path / f"out{lag_s}"
-        assert cli.main(["replay", str(tlog), "--out", str(out), "-q"]) == 0
+        assert cli.main(["replay", str(tlog), "--out", str(out), "-q", *PERFECT_REFERENCE]) == 0
         cal = json.loads((out / "calibration.json").read_text())
         assert cal["reference"]["yaw_source"] == "none"
         for c in cal["compasses"]:
@@ -391,7 +397,8 @@ def test_a_dead_compass_is_left_out_and_the_others_calibrated(runs, tmp_path, ca
         m, field_mG=np.tile(m.field_mG[0], (len(m.t_s), 1))) for m in log.mags]
     bin_path = tmp_path / "00000002.BIN"
     write_bin_like(dataclasses.replace(log, mags=dead), bin_path)
-    assert cli.main(["replay", str(bin_path), "--out", str(tmp_path / "o"), "-q"]) == 0
+    assert cli.main(["replay", str(bin_path), "--out", str(tmp_path / "o"), "-q",
+                     *PERFECT_REFERENCE]) == 0
     cal = json.loads((tmp_path / "o" / "calibration.json").read_text())
     assert [c["index"] for c in cal["compasses"]] == [1]
     assert any(w.startswith("left out: compass 2:") and "frozen" in w for w in cal["warnings"])
