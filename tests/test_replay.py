@@ -123,15 +123,24 @@ def test_compass_yaw_forced_as_reference_is_flagged_circular(runs):
 
 
 def test_compass_yaw_picks_the_yaw_free_solve_by_itself(runs):
+    """Without a heading reference the circular deviation (the rotation of soft iron about the
+    vertical) shows only through the tilt, and an EKF's tilt errors blur it to about the
+    current calibration's own spread: refused (exit 3), the prediction at least what it
+    delivers; with a reference stated good (and made so), accepted and within the old bar."""
     truth, out, code = runs("compass_yaw")
-    assert code == 0
+    assert code == 3
     cal = json.loads((out / "calibration.json").read_text())
     assert cal["reference"]["yaw_source"] == "none" and not cal["reference"]["circular"]
     assert "EK3_SRC1_YAW=1" in cal["reference"]["reason"]
     for c in cal["compasses"]:  # nothing to compare with sample by sample: said so, not faked
         assert c["fit"]["heading_rms_after_deg"] is None
+    predicted = {c["index"]: c["fit"]["predicted_heading_error_deg"] for c in cal["compasses"]}
     for index, value in after_rms(truth, out).items():  # 0.40° with an EKF's tilt errors
-        assert value <= 0.6, (index, value)
+        assert value <= 0.6 and value <= 2.0 * predicted[index], (index, value, predicted)
+    truth, out, code = runs("compass_yaw", perfect=True)
+    assert code == 0
+    for index, value in after_rms(truth, out).items():
+        assert value <= 0.1, (index, value)
 
 
 def test_gps_yaw_reference(runs):
@@ -365,7 +374,10 @@ def test_flat_water_circling_recovers_the_hard_iron_and_keeps_the_rest(runs):
     assert c["hard_iron_mG"][0] == pytest.approx(want[0], abs=3.0)
     assert c["hard_iron_mG"][1] == pytest.approx(want[1], abs=3.0)
     assert {"c", "f"} <= set(c["observability"]["kept_terms"])
-    assert {"a", "b", "d", "e", "P", "Q"} <= set(c["observability"]["estimated_terms"])
+    # b and d (with a and e the horizontal soft iron) were said estimated under a white-noise
+    # covariance; without a heading their antisymmetric part shows only through ±2° of tilt,
+    # which the EKF's own tilt errors blur: they are kept too, and the prediction counts it
+    assert {"a", "e", "P", "Q"} <= set(c["observability"]["estimated_terms"])
     assert cal["reference"]["yaw_source"] == "none"
 
 

@@ -60,6 +60,11 @@ def _compass_json(r: CompassResult) -> dict[str, Any]:
             "heading_rms_after_deg": _num(r.heading_rms_after_deg, 4),
             "lag_s": _num(r.samples.lag.lag_s, 4) if r.samples.lag else 0.0,
             "lag_sigma_s": _num(r.samples.lag.sigma_s, 4) if r.samples.lag else None,
+            # the honest covariance (estimation/uncertainty.py): the residuals' correlation
+            # time, and how much its variances exceed white independent samples' (on average)
+            "residual_correlation_s": _num(f.honest.residual_correlation_s, 2)
+            if f.honest else None,
+            "variance_inflation": _num(f.honest.inflation, 1) if f.honest else None,
         },
         "observability": {
             "predicted_heading_error_deg": _num(o.predicted_heading_error_deg, 4),
