@@ -17,6 +17,7 @@ import sitl
 from companion import cli, service
 from companion.live import State
 from companion.outputs.report import all_params
+from companion.pipeline import Settings
 from sitl import evaluate
 from sitl.scenario import AttitudeErrorConfig
 from sitl.server import SimServer, parse_endpoint
@@ -30,6 +31,12 @@ def perfect(scenario: str) -> sitl.Scenario:
     verify, refusals, outputs), not of accuracy."""
     return dataclasses.replace(sitl.load_scenario(scenario),
                                attitude_error=AttitudeErrorConfig.perfect())
+
+
+# what a user with a perfect reference says of it (the prediction follows what is stated)
+PERFECT_SETTINGS = Settings(vertical_error_deg=0.001, reference_correlation_s=0.0,
+                            vertical_drift_deg=0.0, vertical_bias_deg=0.0,
+                            reference_heading_error_deg=0.001)
 
 
 async def with_sim(scenario: str | sitl.Scenario, body, *, seed: int = 3, before=None):
@@ -68,7 +75,7 @@ def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path):
         return await service.run(service.RunConfig(
             endpoint=url, push=True, reboot=True, push_limit_deg=0.05, solve_period_s=1.0,
             backup_dir=tmp_path / "backups", state_dir=tmp_path / "state", max_run_s=120.0,
-            stop_after=(State.VERIFIED, State.ROLLED_BACK)))
+            stop_after=(State.VERIFIED, State.ROLLED_BACK), settings=PERFECT_SETTINGS))
 
     sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body))
     assert result.state == State.VERIFIED and result.push_status == "verified"
@@ -114,7 +121,7 @@ def test_armed_vehicle_is_refused_and_nothing_written(tmp_path):
         return await service.run(service.RunConfig(
             endpoint=url, push=True, push_limit_deg=0.5, solve_period_s=1.0,
             backup_dir=tmp_path / "b", max_run_s=60.0,
-            stop_after=(State.VERIFIED, State.ROLLED_BACK)))
+            stop_after=(State.VERIFIED, State.ROLLED_BACK), settings=PERFECT_SETTINGS))
 
     sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body, before=arm))
     assert sim.armed
@@ -211,7 +218,7 @@ def test_named_value_float_and_statustext_reach_the_vehicle(tmp_path):
             try:
                 res = await service.run(service.RunConfig(
                     endpoint=f"tcp:127.0.0.1:{server.port}", solve_period_s=1.0, nvf_hz=20.0,
-                    max_run_s=30.0))  # wall time: enough samples on a loaded machine too
+                    max_run_s=30.0, settings=PERFECT_SETTINGS))  # wall time: enough samples on a loaded machine too
                 # READY, or re-solving from READY when the run ended
                 assert res.state in (State.READY, State.SOLVING)
                 assert res.calibration is not None and res.calibration.status == "ok"

@@ -7,8 +7,6 @@ with a yaw reference's noise and wander. The delivered heading error is scored o
 and tilts (sitl.evaluate's scoring, levelled with the vehicle's own biased roll and pitch).
 """
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 

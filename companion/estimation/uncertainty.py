@@ -74,8 +74,9 @@ Sizes are kept small: the sums run on an even subsample of at most HONEST_SAMPLE
 for ``thin`` samples (a correlated process's double sum scales by thin², a white one's by thin;
 (U3) is corrected for its white part accordingly).
 
-The effective number of independent samples is reported as ``n_eff = N tr(A₀⁻¹)/tr(Σ_p)``-like
-ratio: the white-noise covariance over the honest one (its inflation, ``inflation``).
+How far from independent white samples the data are is reported as ``Honest.inflation``, the
+mean ratio of the honest variances to ``A⁻¹``'s (the samples count as about N / inflation
+independent ones).
 """
 
 from __future__ import annotations
@@ -487,5 +488,7 @@ def thin_rows(n: int, limit: int = HONEST_SAMPLES) -> tuple[NDArray[np.intp], fl
     return idx, n / max(len(idx), 1)
 
 
-__all__ = ["GaussMarkov", "Honest", "Motion", "linear_fit_honest", "ReferenceErrors", "Sensitivities", "attitude_derivatives",
-           "attitude_rate", "honest", "sandwich", "score_covariance", "thin_rows"]
+__all__ = ["GaussMarkov", "Honest", "Motion", "ReferenceErrors", "Sensitivities",
+           "attitude_derivatives", "attitude_rate", "eiv_score", "honest", "linear_fit_honest",
+           "process_meat", "residual_correlation_s", "sandwich", "score_covariance",
+           "thin_rows"]
