@@ -120,7 +120,7 @@ def test_armed_vehicle_is_refused_and_nothing_written(tmp_path):
             await link.command_long(400, 1.0)  # MAV_CMD_COMPONENT_ARM_DISARM
         return await service.run(service.RunConfig(
             endpoint=url, push=True, push_limit_deg=0.5, solve_period_s=1.0,
-            backup_dir=tmp_path / "b", max_run_s=60.0,
+            backup_dir=tmp_path / "b", max_run_s=120.0,  # the swing's 270° on a loaded machine
             stop_after=(State.VERIFIED, State.ROLLED_BACK), settings=PERFECT_SETTINGS))
 
     sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body, before=arm))
@@ -169,13 +169,13 @@ def test_nmea_and_mqtt_outputs(tmp_path, broker):
             return await service.run(service.RunConfig(  # runs on a while after READY
                 endpoint=url, solve_period_s=1.0, nmea=f"udp:127.0.0.1:{nmea_port}",
                 nmea_rate_hz=10.0, mqtt=f"mqtt://{broker.host}:{broker.port}/companion",
-                max_run_s=8.0))
+                max_run_s=8.0, settings=PERFECT_SETTINGS))
         finally:
             await asyncio.sleep(0.5)
             for t in tasks:
                 t.cancel()
 
-    sim, result = asyncio.run(with_sim("moderate_turn", body))
+    sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body))  # outputs' mechanics
     assert result.calibration is not None and result.calibration.status == "ok"
     kinds = {s[3:6] for s in got["nmea"]}
     assert {"HDG", "HDM", "HDT", "THS"} <= kinds
@@ -278,20 +278,22 @@ def test_sigterm_stops_cleanly(tmp_path):
 def test_compass_derived_yaw_goes_yaw_free_and_pushes(tmp_path):
     """EK3_SRC1_YAW = 1 in a moderate sea: the EKF yaw carries the deviation; the companion
     solves yaw-free on its own (its lag by the vertical alone), and what it pushes after one
-    turn removes the deviation to the issue's 0.1° (checked against the truth)."""
+    turn removes the deviation to the issue's 0.1° (checked against the truth). On a perfect
+    vertical, stated so: with an EKF's tilt errors the circular deviation is not seen without
+    a heading and the calibration is honestly refused (test_replay's compass_yaw)."""
     async def body(url):
         return await service.run(service.RunConfig(
             endpoint=url, push=True, reboot=True, push_limit_deg=0.05, solve_period_s=1.0,
             push_min_span_deg=359.0,  # yaw-free: its prediction is optimistic before a full turn
             backup_dir=tmp_path / "b", max_run_s=120.0,
-            stop_after=(State.VERIFIED, State.ROLLED_BACK)))
+            stop_after=(State.VERIFIED, State.ROLLED_BACK), settings=PERFECT_SETTINGS))
 
-    sim, result = asyncio.run(with_sim("moderate_compass_yaw", body))
+    sim, result = asyncio.run(with_sim(perfect("moderate_compass_yaw"), body))
     cal = result.calibration
     assert cal.reference.yaw_source == "none" and not cal.reference.circular
     assert result.state == State.VERIFIED
     for index, rms in after_rms(sim, sim.params.snapshot(), cal).items():
-        assert rms <= 0.4, (index, rms)  # 0.27° measured with an EKF's tilt errors
+        assert rms <= 0.1, (index, rms)  # the issue's 0.1°, on a perfect vertical
 
 
 def test_live_gyrocompass_is_the_reference_when_the_ekf_yaw_is_the_compass(tmp_path):
@@ -343,7 +345,7 @@ def test_live_gyrocompass_is_the_reference_when_the_ekf_yaw_is_the_compass(tmp_p
 def test_live_estimates_and_compensates_the_lag(tmp_path):
     import dataclasses
 
-    sc = dataclasses.replace(sitl.load_scenario("moderate_turn"), lag_s=0.08)
+    sc = dataclasses.replace(perfect("moderate_turn"), lag_s=0.08)  # the lag's mechanics
 
     async def body():
         sim = sitl.Simulator(sc, seed=6)
@@ -354,7 +356,7 @@ def test_live_estimates_and_compensates_the_lag(tmp_path):
             try:
                 return sim, await service.run(service.RunConfig(
                     endpoint=f"tcp:127.0.0.1:{server.port}", solve_period_s=1.0,
-                    max_run_s=12.0))
+                    max_run_s=12.0, settings=PERFECT_SETTINGS))
             finally:
                 stop.set()
                 await task
