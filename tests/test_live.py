@@ -169,7 +169,7 @@ def test_nmea_and_mqtt_outputs(tmp_path, broker):
             return await service.run(service.RunConfig(  # runs on a while after READY
                 endpoint=url, solve_period_s=1.0, nmea=f"udp:127.0.0.1:{nmea_port}",
                 nmea_rate_hz=10.0, mqtt=f"mqtt://{broker.host}:{broker.port}/companion",
-                max_run_s=8.0, settings=PERFECT_SETTINGS))
+                max_run_s=30.0, settings=PERFECT_SETTINGS))  # honest: one heading is not enough
         finally:
             await asyncio.sleep(0.5)
             for t in tasks:
@@ -356,7 +356,7 @@ def test_live_estimates_and_compensates_the_lag(tmp_path):
             try:
                 return sim, await service.run(service.RunConfig(
                     endpoint=f"tcp:127.0.0.1:{server.port}", solve_period_s=1.0,
-                    max_run_s=12.0, settings=PERFECT_SETTINGS))
+                    max_run_s=30.0, settings=PERFECT_SETTINGS))  # past one heading: a result
             finally:
                 stop.set()
                 await task
