@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-tools bench clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,8 +14,20 @@ $(BIN)/.installed: pyproject.toml
 demo: $(BIN)/.installed
 	$(BIN)/companion demo
 
-test: $(BIN)/.installed
-	$(BIN)/python -m pytest -q
+test: $(BIN)/.installed test-tools
+	PATH="$$PATH:/usr/sbin" $(BIN)/python -m pytest -q
+
+# What the tests run for real besides Python: mosquitto (the MQTT tests' broker). Installed with
+# apt-get when we are root and it is missing; otherwise one line says what to install.
+test-tools:
+	@if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "make test: installing mosquitto (the MQTT tests' broker)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto >/dev/null; \
+	  else \
+	    echo "make test: mosquitto is missing: install it (sudo apt-get install mosquitto)" >&2; exit 1; \
+	  fi; \
+	fi
 
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/run.py

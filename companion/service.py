@@ -29,6 +29,7 @@ from companion.ardupilot import ParamError
 from companion.estimation.fit import FitError
 from companion.link.mavlink import MavlinkLink
 from companion.link.params import ParamClient
+from companion.link.statustext import send_statustext
 from companion.live import Collector, Heading, Progress, State
 from companion.pipeline import Calibration, Settings
 from companion.samples import CompassSamples, SampleReservoir
@@ -174,9 +175,8 @@ class Service:
         log.info("%s", text)
         if not self.cfg.panel:
             print(f"companion: {text}", flush=True)
-        with contextlib.suppress(Exception):
-            self.link.send_nowait(self.link.mav.statustext_encode(
-                severity, f"companion: {text}"[:50].encode()))
+        with contextlib.suppress(Exception):  # ASCII, 50 characters a piece, words whole
+            send_statustext(self.link, severity, f"companion: {text}")
 
     def set_state(self, state: State, why: str = "") -> None:
         c = self.collector

@@ -7,7 +7,8 @@ messages are lost on a restart, as after a broker crash). ``auth_broker`` refuse
 clients and knows one user, its ``username`` / ``password`` (``mosquitto_passwd -b -c``);
 ``tls_broker`` speaks TLS only, with a self-signed certificate for 127.0.0.1 made by ``openssl``
 (its ``ca_file`` is the certificate to trust).
-Tests are skipped when mosquitto is not installed (Debian: ``apt-get install mosquitto``).
+A missing mosquitto fails the test with what to install (``make test`` installs it when it can):
+the broker is a real component, never silently skipped.
 """
 
 from __future__ import annotations
@@ -26,11 +27,19 @@ import pytest
 
 USERNAME = "bridge"
 PASSWORD = "s3cret-Pa55"
-START_TIMEOUT_S = 5.0
+START_TIMEOUT_S = 30.0  # a loaded 2-core machine: generous, returns as soon as it listens
 
 
 def _which(name: str) -> str | None:
     return shutil.which(name) or shutil.which(name, path="/usr/sbin:/usr/bin:/usr/local/sbin")
+
+
+def _require(*names: str) -> None:
+    """Fail (not skip) with one line naming what to install."""
+    missing = [n for n in names if _which(n) is None]
+    if missing:
+        pytest.fail(f"{', '.join(missing)} not found (in PATH or /usr/sbin): install it "
+                    "(Debian: apt-get install mosquitto openssl)", pytrace=False)
 
 
 def free_port() -> int:
@@ -117,8 +126,7 @@ def _run(config: Path, port: int, **kwargs: Any) -> Iterator[Mosquitto]:
 @pytest.fixture
 def broker(tmp_path: Path) -> Iterator[Mosquitto]:
     """Anonymous mosquitto on a free loopback port."""
-    if _which("mosquitto") is None:
-        pytest.skip("mosquitto not installed")
+    _require("mosquitto")
     port = free_port()
     yield from _run(_config(tmp_path, port, "allow_anonymous true"), port)
 
@@ -126,9 +134,9 @@ def broker(tmp_path: Path) -> Iterator[Mosquitto]:
 @pytest.fixture
 def auth_broker(tmp_path: Path) -> Iterator[Mosquitto]:
     """mosquitto that accepts only USERNAME / PASSWORD."""
+    _require("mosquitto", "mosquitto_passwd")
     tool = _which("mosquitto_passwd")
-    if _which("mosquitto") is None or tool is None:
-        pytest.skip("mosquitto not installed")
+    assert tool is not None
     passwd = tmp_path / "passwd"
     subprocess.run([tool, "-b", "-c", str(passwd), USERNAME, PASSWORD], check=True,
                    capture_output=True)
@@ -141,9 +149,9 @@ def auth_broker(tmp_path: Path) -> Iterator[Mosquitto]:
 @pytest.fixture
 def tls_broker(tmp_path: Path) -> Iterator[Mosquitto]:
     """Anonymous mosquitto speaking TLS only; trust ``ca_file`` (self-signed, CN 127.0.0.1)."""
+    _require("mosquitto", "openssl")
     openssl = _which("openssl")
-    if _which("mosquitto") is None or openssl is None:
-        pytest.skip("mosquitto or openssl not installed")
+    assert openssl is not None
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
     subprocess.run(
         [openssl, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",

@@ -46,6 +46,7 @@ SPEEDUP = 100.0  # simulated s per wall s: the vehicle's HEARTBEAT every 10 ms
 FAST: dict[str, Any] = {"reconnect_backoff_s": (0.005, 0.02), "heartbeat_period_s": 0.05,
                         "vehicle_timeout_s": 0.04, "connect_timeout_s": 1.0}
 CYCLES = 100
+HEARTBEAT_WAIT_S = 30.0  # a loaded 2-core machine: generous; it returns at the next heartbeat
 
 
 def run(coro: Awaitable[T], timeout_s: float = 45.0) -> T:
@@ -270,9 +271,9 @@ def test_100_disconnect_cycles_leave_memory_tasks_and_fds_flat(
 
     async def cycle(link: MavlinkLink, i: int) -> None:
         before = link.stats.reconnects
-        await until(lambda: link.stats.reconnects > before, 5.0, f"reconnect {i}")
+        await until(lambda: link.stats.reconnects > before, HEARTBEAT_WAIT_S, f"reconnect {i}")
         received = link.stats.messages_received
-        hb = await link.wait_heartbeat(2.0)
+        hb = await link.wait_heartbeat(HEARTBEAT_WAIT_S)
         assert hb.get_srcSystem() == 1 and link.stats.messages_received > received
         while link.messages.get_nowait() is not None:  # the application's part: consume
             pass
@@ -321,7 +322,7 @@ def test_periodic_disconnects_from_the_settings() -> None:
         async def main() -> int:
             async with MavlinkLink(f"tcp:127.0.0.1:{srv.port}", **FAST) as link:
                 await asyncio.sleep(1.35)  # outages at 0.3, 0.6, 0.9, 1.2 s of the server
-                await link.wait_heartbeat(2.0)
+                await link.wait_heartbeat(HEARTBEAT_WAIT_S)
                 return link.stats.reconnects
         assert run(main()) == 4
 

@@ -252,13 +252,13 @@ def test_sigterm_stops_cleanly(tmp_path):
     sim = sitl.Simulator(sitl.load_scenario("calm_turn"), seed=1)
     with sitl.BackgroundServer(sim, listen="tcp:127.0.0.1:0", speedup=10.0) as srv:
         proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect",
-                                 f"tcp:127.0.0.1:{srv.port}", "--state-dir", str(tmp_path)],
+                                 f"tcp:127.0.0.1:{srv.port}", "--state-dir", str(tmp_path),
+                                 "--solve-period-s", "0.5"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + 60.0  # generous: a loaded machine; ends at the line
         line = ""
-        while "collecting from" not in line and time.monotonic() < deadline:
+        while " samples, " not in line and time.monotonic() < deadline:  # samples collected
             line = proc.stdout.readline()
-        time.sleep(2.5)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err

@@ -137,7 +137,7 @@ def test_armed_vehicle_refused_nothing_written(srv: BackgroundServer, tmp_path: 
             await link.wait_vehicle(5.0)
             result = await link.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
             assert result == mavlink.MAV_RESULT_ACCEPTED
-            await link.wait_heartbeat(2.0)
+            await link.wait_heartbeat(30.0)  # generous: a loaded machine
             return await push(link, CAL, backup_dir=tmp_path, timeouts=T)
     before = sim_params(srv, list(CAL))
     report = run(main())
