@@ -162,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mqtt-username")
     run.add_argument("--mqtt-password", help="or set COMPANION_MQTT_PASSWORD")
     run.add_argument("--state-dir", type=Path, help="keep samples and calibration here")
-    run.add_argument("--backup-dir", type=Path, default=Path("backups"))
+    run.add_argument("--backup-dir", type=Path,
+                     help="push backups and reports (default: STATE_DIR/backups, else ./backups)")
     run.add_argument("--duration", type=_positive, help="stop after this many seconds")
     run.add_argument("--http", metavar="[HOST:]PORT",
                      help="serve the live page there (just a port: on 127.0.0.1 only)")
@@ -174,8 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.run_parser = run  # type: ignore[attr-defined] - for --config (companion.config)
     rp = sub.add_parser("report", help="one self-contained HTML page of a replay's folder")
     rp.add_argument("dir", type=Path, help="the folder companion replay wrote")
-    from companion.push import add_push_parser
+    from companion.push import add_armed_modes_argument, add_push_parser
 
+    add_armed_modes_argument(run, "--push-armed-modes")
     add_push_parser(sub)
     d = sub.add_parser("demo", help="the built-in simulator end to end (the README's main job)")
     d.add_argument("--scenario", default="moderate_turn")
@@ -266,6 +268,7 @@ def run_config_from(args: argparse.Namespace):
         mqtt_username=args.mqtt_username,
         mqtt_password=args.mqtt_password or os.environ.get("COMPANION_MQTT_PASSWORD"),
         state_dir=args.state_dir, backup_dir=args.backup_dir, max_run_s=args.duration,
+        push_armed_modes=args.push_armed_modes,
         panel=sys.stdout.isatty(), signing_key=signing_key, http=args.http,
         http_token=args.http_token or os.environ.get("COMPANION_HTTP_TOKEN"))
 

@@ -4,8 +4,11 @@ A state machine (ArduPilot's CompassCalibrator is the model), changed only by
 :meth:`Collector.set_state` and reported as immutable :class:`Progress` snapshots::
 
     COLLECTING -> SOLVING -> READY -> PUSHING -> VERIFIED
-         ^           |         |          `---> ROLLED_BACK
-         `-----------'         `--(more data)--> SOLVING
+         ^           |         |        |  ^  `---> ROLLED_BACK, FAILED (rollback in doubt),
+         `-----------'         |        |  |        REFUSED (nothing written)
+                               |        v  | (disarmed)
+                               |      PENDING (armed: waiting to push)
+                               `--(more data)--> SOLVING
 
 Messages are buffered for a few seconds, then aligned by the replay pipeline's own
 :func:`companion.samples.align` (attitude interpolation, undoing the vehicle's *current*
@@ -45,6 +48,9 @@ class State(str, enum.Enum):
     PUSHING = "PUSHING"
     VERIFIED = "VERIFIED"
     ROLLED_BACK = "ROLLED_BACK"
+    PENDING = "PENDING"  # the push was refused because the vehicle is armed: goes at disarm
+    REFUSED = "REFUSED"  # the push was refused for another reason; nothing was written
+    FAILED = "FAILED"  # a rollback could not be verified: parameters in doubt
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,13 @@ backup and a rollback.
 The rules, in the order they apply:
 
 1. refuse while the vehicle is armed (its HEARTBEAT is checked before and between writes; armed
-   in the middle stops the push and rolls back);
+   in the middle stops the push and rolls back) — "refused" with ``refused_because = "armed"``,
+   which the live service keeps as a pending push until the vehicle disarms. With
+   ``armed_modes`` (Rover mode numbers, e.g. MANUAL and HOLD) an armed vehicle in one of them is
+   pushed to, the safe way (:meth:`_Push.write_all_armed`): compass by compass, each out of use
+   (``COMPASS_USEn = 0``) while its parameters change, so that no half-written correction is
+   ever fused, then the EKF's yaw reset; never a custom orientation (it needs a reboot, which
+   ArduPilot refuses while armed);
 2. never write COMPASS_DEV_ID* (dropped with a warning: they identify the sensors);
 3. read the current value of every parameter to be written and save them to a new file
    ``backup-<UTC>-<sysid>.param`` (never over an existing one);
@@ -20,7 +26,14 @@ The rules, in the order they apply:
    back (STAT_BOOTCNT counts up) and check the values again; otherwise the report says so.
 
 A dry run reads the current values and reports the differences; it writes nothing, not even a
-file. Otherwise ``push-<UTC>.json`` (the :class:`PushReport`) is written beside the backup.
+file, and so is allowed while armed. Otherwise ``push-<UTC>.json`` (the :class:`PushReport`) is
+written beside the backup.
+
+The EKF's yaw reset: EKF3 resets its yaw and magnetic field states from the compass whenever
+its yaw source changes back to the compass (``NavEKF3_core::SelectMagFusion``: a new
+``EK3_SRC1_YAW`` sets ``yaw_source_reset``, which sets ``magYawResetRequest``), so after an armed
+push with ``EK3_SRC1_YAW`` 1 (compass) or 3 (GPS, compass fallback) it is set to 0 and back;
+otherwise the EKF would take the corrected field for a magnetic anomaly and drift to it slowly.
 """
 
 from __future__ import annotations
@@ -86,6 +99,7 @@ class PushConfig:
     timeouts: PushTimeouts = PushTimeouts()
     force: bool = False
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing (secret)
+    armed_modes: frozenset[int] = frozenset()  # Rover modes a push may happen in while armed
 
 
 @dataclass(frozen=True)
@@ -126,6 +140,9 @@ class PushReport:
     needs_reboot: bool = False
     rebooted: bool = False
     messages: tuple[str, ...] = ()
+    refused_because: str = ""  # "armed" (worth trying again when disarmed), "nothing", ...
+    armed: bool = False  # written while armed (armed_modes), compass by compass
+    yaw_reset: bool = False  # the EKF was told to take its yaw from the compass again
 
     def to_json(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -166,6 +183,54 @@ def needs_reboot(name: str, value: float) -> bool:
     return bool(_CUSTOM_ORIENT.match(name)) and round(value) in ardupilot.CUSTOM_ROTATIONS
 
 
+ROVER_MODES: dict[str, int] = {"MANUAL": 0, "ACRO": 1, "STEERING": 3, "HOLD": 4, "LOITER": 5,
+                               "FOLLOW": 6, "SIMPLE": 7, "DOCK": 8, "CIRCLE": 9, "AUTO": 10,
+                               "RTL": 11, "SMART_RTL": 12, "GUIDED": 15}
+COMPASS_YAW_SOURCES = (1, 3)  # EK3_SRC1_YAW: compass; GPS with compass fallback
+YAW_SOURCE = "EK3_SRC1_YAW"
+
+
+def parse_modes(text: str) -> frozenset[int]:
+    """``"MANUAL,HOLD"`` -> Rover mode numbers; raises ValueError naming the unknown ones."""
+    names = [n.strip().upper() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in ROVER_MODES]
+    if bad:
+        raise ValueError(f"unknown Rover mode {', '.join(bad)} (choose from "
+                         f"{', '.join(ROVER_MODES)})")
+    return frozenset(ROVER_MODES[n] for n in names)
+
+
+def mode_names(modes: frozenset[int]) -> str:
+    return ",".join(n for n, m in ROVER_MODES.items() if m in modes)
+
+
+def armed_refusal(link: MavlinkLink, armed_modes: frozenset[int] = frozenset()) -> str | None:
+    """Why the vehicle's arming forbids a push now (its last HEARTBEAT), or None: disarmed, or
+    armed in one of ``armed_modes``."""
+    if not link.armed:
+        return None
+    hb = link.heartbeat
+    if hb is not None and int(hb.custom_mode) in armed_modes:
+        return None
+    also = f" or put it in {mode_names(armed_modes)}" if armed_modes else ""
+    return f"the vehicle is armed: disarm it{also} before pushing parameters"
+
+
+def compass_of(name: str) -> int | None:
+    """Which compass (1..3) a COMPASS_* correction parameter belongs to."""
+    for index in (1, 2, 3):
+        for key, prefix in ardupilot.names(index).items():
+            if key != "dev_id" and (name == prefix or (prefix.endswith("_")
+                                                       and name[:-1] == prefix)):
+                return index
+    return None
+
+
+def use_param(index: int) -> str:
+    """COMPASS_USE, COMPASS_USE2, COMPASS_USE3: is the compass fused."""
+    return "COMPASS_USE" if index == 1 else f"COMPASS_USE{index}"
+
+
 def _write_order(names: Sequence[str], current: Mapping[str, float]) -> list[str]:
     """``*_ENABLE`` first (they reveal their groups), then in the given order, unknown last."""
     enables = [n for n in names if n.endswith("_ENABLE")]
@@ -178,8 +243,12 @@ class _Push:
     """The state of one push; :func:`push` is its only user."""
 
     def __init__(self, link: MavlinkLink, client: ParamClient, wanted: dict[str, float],
-                 backup_dir: Path, timeouts: PushTimeouts, stop: asyncio.Event | None) -> None:
+                 backup_dir: Path, timeouts: PushTimeouts, stop: asyncio.Event | None,
+                 armed_modes: frozenset[int] = frozenset()) -> None:
         self.link, self.client, self.wanted = link, client, wanted
+        self.armed_modes = armed_modes
+        self.armed_push = False
+        self.yaw_reset = False
         self.backup_dir, self.t, self.stop = backup_dir, timeouts, stop
         self.started = _utc_now()
         self.messages: list[str] = []
@@ -199,7 +268,8 @@ class _Push:
         self.messages.append(text)
 
     def report(self, status: PushStatus, *, rollback: tuple[ParamChange, ...] = (),
-               in_doubt: tuple[str, ...] = (), dry_run: bool = False) -> PushReport:
+               in_doubt: tuple[str, ...] = (), dry_run: bool = False,
+               refused_because: str = "") -> PushReport:
         changes = []
         for name, new in self.wanted.items():
             old = self.current.get(name, self.backup.get(name))
@@ -221,7 +291,8 @@ class _Push:
                           _utc_now().isoformat(timespec="seconds"), tuple(changes),
                           str(self.backup_path) if self.backup_path else None, None, rollback,
                           in_doubt, self.dropped, self.needs_reboot, self.rebooted,
-                          tuple(self.messages))
+                          tuple(self.messages), refused_because, self.armed_push,
+                          self.yaw_reset)
 
     # --- steps -------------------------------------------------------------------------------
 
@@ -246,10 +317,13 @@ class _Push:
         await asyncio.to_thread(ardupilot.write_param_file, self.backup_path, dict(self.backup),
                                 header)
 
+    def armed_refusal(self) -> str | None:
+        return armed_refusal(self.link, self.armed_modes)
+
     def interrupted(self) -> str | None:
         if self.stop is not None and self.stop.is_set():
             return "interrupted"
-        if self.link.armed:
+        if self.armed_refusal() is not None:
             return "the vehicle was armed during the push"
         return None
 
@@ -297,6 +371,54 @@ class _Push:
             self.results[name] = result
             if result.status != "ok":
                 return f"{name}: {result.status} ({result.detail})"
+        return None
+
+    async def write_one(self, name: str, value: float) -> str | None:
+        """PARAM_SET one parameter (recorded for the rollback); the reason it failed, or None."""
+        if (why := self.interrupted()) is not None:
+            return why
+        if not await self.link_back():
+            return f"link to {self.link.endpoint} lost"
+        result = await self.set(name, value)
+        if name not in self.written:
+            self.written.append(name)
+        self.results[name] = result
+        if result.status != "ok":
+            return f"{name}: {result.status} ({result.detail})"
+        return None
+
+    async def write_all_armed(self) -> str | None:
+        """Armed, in an allowed mode: each compass's changed parameters written as one set
+        while the compass is out of use (COMPASS_USEn = 0: the EKF does not fuse it), its use
+        then given back; at the end the EKF's yaw reset (module doc). The reason it stopped, or
+        None. Everything written, the use flags and the yaw source included, is in the backup
+        and rolled back on failure."""
+        groups: dict[int | None, list[str]] = {}
+        for name in _write_order(list(self.wanted), self.current):
+            old = self.backup.get(name)
+            if old is None or not same_f32(old, self.wanted[name]):
+                groups.setdefault(compass_of(name), []).append(name)
+        for index, names in groups.items():
+            use = use_param(index) if index is not None else None
+            use_was = self.backup.get(use) if use is not None else None
+            if use is not None and use_was:
+                if (why := await self.write_one(use, 0.0)) is not None:
+                    return why
+            for name in names:
+                if (why := await self.write_one(name, self.wanted[name])) is not None:
+                    return why
+            if use is not None and use_was:
+                if (why := await self.write_one(use, use_was)) is not None:
+                    return why
+            self.say(f"compass {index}: {len(names)} parameters written while out of use"
+                     if index is not None else f"{', '.join(names)} written")
+        source = self.backup.get(YAW_SOURCE)
+        if groups and source is not None and round(source) in COMPASS_YAW_SOURCES:
+            for value in (0.0, source):  # back to the compass: EKF3 resets yaw and field
+                if (why := await self.write_one(YAW_SOURCE, value)) is not None:
+                    return why
+            self.yaw_reset = True
+            self.say(f"EKF yaw reset ({YAW_SOURCE} {source:g} -> 0 -> {source:g})")
         return None
 
     async def verify(self, names: Sequence[str], expected: Mapping[str, float]) -> list[str]:
@@ -387,7 +509,8 @@ class _Push:
 async def push(link: MavlinkLink, params: Mapping[str, float], *, backup_dir: str | Path,
                dry_run: bool = False, reboot: bool = False,
                timeouts: PushTimeouts = PushTimeouts(), stop: asyncio.Event | None = None,
-               client: ParamClient | None = None) -> PushReport:
+               client: ParamClient | None = None,
+               armed_modes: frozenset[int] = frozenset()) -> PushReport:
     """Push ``params`` to the vehicle on ``link`` (see the module doc for the rules).
 
     ``stop`` (set by a first Ctrl-C) stops between two writes and rolls back. The report file is
@@ -400,7 +523,8 @@ async def push(link: MavlinkLink, params: Mapping[str, float], *, backup_dir: st
         raise PushInputError(f"not finite: {', '.join(bad)}")
     dropped = tuple(n for n in names if _DEV_ID.match(n))
     wanted = {n: values[n] for n in names if n not in dropped}
-    job = _Push(link, client or ParamClient(link), wanted, Path(backup_dir), timeouts, stop)
+    job = _Push(link, client or ParamClient(link), wanted, Path(backup_dir), timeouts, stop,
+                armed_modes)
     job.dropped = dropped
     for n in dropped:
         job.say(f"{n} is never written (it identifies the sensor): dropped", logging.WARNING)
@@ -420,11 +544,11 @@ async def push(link: MavlinkLink, params: Mapping[str, float], *, backup_dir: st
 async def _run(job: _Push, dry_run: bool, reboot: bool) -> PushReport:
     if not job.wanted:
         job.say("nothing to write")
-        return job.report("refused")
+        return job.report("refused", refused_because="nothing to write")
     await job.fresh_heartbeat()
-    if job.link.armed:
-        job.say("the vehicle is armed: disarm it before pushing parameters", logging.ERROR)
-        return job.report("refused")
+    if not dry_run and (why := job.armed_refusal()) is not None:  # a dry run writes nothing
+        job.say(why, logging.ERROR)
+        return job.report("refused", refused_because="armed")
     # *_ENABLE first: while one is 0 the parameters of its group are hidden (AP_PARAM_FLAG_ENABLE)
     # and would only be waited for in vain; they are read once the _ENABLE has been written
     enables = [n for n in job.wanted if n.endswith("_ENABLE")]
@@ -443,17 +567,31 @@ async def _run(job: _Push, dry_run: bool, reboot: bool) -> PushReport:
     job.needs_reboot = any(needs_reboot(n, v) for n, v in job.wanted.items()
                            if n not in job.current or not same_f32(job.current[n], v))
     if dry_run:
+        if job.link.armed:
+            job.say("the vehicle is armed (a dry run writes nothing)")
         return job.report("dry_run", dry_run=True)
+    if job.link.armed and job.needs_reboot:
+        job.say("the vehicle is armed and the custom orientation needs a reboot: disarm it "
+                "before pushing", logging.ERROR)
+        return job.report("refused", refused_because="armed")
     job.backup = dict(job.current)
+    if job.link.armed:  # what write_all_armed touches beside the calibration, backed up too
+        extra = [use_param(i) for i in sorted({compass_of(n) for n in job.wanted} - {None})
+                 if i is not None] + [YAW_SOURCE]
+        job.backup.update(await job.read([n for n in extra if n not in job.backup]))
     await job.write_backup()
     await job.fresh_heartbeat(max_age_s=None)  # armed meanwhile? a heartbeat right before
-    if job.link.armed:
-        job.say("the vehicle is armed: disarm it before pushing parameters", logging.ERROR)
-        return job.report("refused")
-    why = await job.write_all()
+    if (armed_why := job.armed_refusal()) is not None:
+        job.say(armed_why, logging.ERROR)
+        return job.report("refused", refused_because="armed")
+    job.armed_push = bool(job.link.armed)
+    if job.armed_push:
+        job.say(f"armed in an allowed mode ({mode_names(job.armed_modes)}): writing compass by "
+                "compass")
+    why = await (job.write_all_armed() if job.armed_push else job.write_all())
     if why is not None and not job.written:
         job.say(f"push stopped before any write: {why}", logging.ERROR)
-        return job.report("refused")
+        return job.report("refused", refused_because="armed" if "armed" in why else why)
     if why is None:
         changed = list(job.wanted)
         bad = await job.verify(changed, {n: job.results[n].wanted if n in job.results
@@ -596,8 +734,24 @@ def add_push_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="seconds to wait for the vehicle's heartbeat (default 10)")
     p.add_argument("--force", action="store_true",
                    help="push a calibration whose status is not ok")
+    add_armed_modes_argument(p)
     add_signing_argument(p)
     return p
+
+
+def _modes(text: str) -> frozenset[int]:
+    try:
+        return parse_modes(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_armed_modes_argument(p: argparse.ArgumentParser, flag: str = "--armed-modes") -> None:
+    p.add_argument(flag, type=_modes, default=frozenset(), metavar="MODE,MODE",
+                   help="push while armed when the vehicle is in one of these Rover modes "
+                        "(e.g. MANUAL,HOLD): compass by compass, each out of use while written, "
+                        "then an EKF yaw reset; never a custom orientation (default: disarmed "
+                        "only)")
 
 
 def config_from_args(args: argparse.Namespace) -> PushConfig:
@@ -608,7 +762,8 @@ def config_from_args(args: argparse.Namespace) -> PushConfig:
         backup_dir=Path(args.backup_dir) if args.backup_dir else path.parent,
         source_system=args.source_system, source_component=args.source_component,
         timeouts=PushTimeouts(heartbeat_s=args.timeout), force=bool(getattr(args, "force", False)),
-        signing_key=signing_key_from(getattr(args, "signing_key", None)))
+        signing_key=signing_key_from(getattr(args, "signing_key", None)),
+        armed_modes=getattr(args, "armed_modes", frozenset()))
 
 
 async def run(config: PushConfig, params: Mapping[str, float]) -> PushReport:
@@ -639,7 +794,8 @@ async def run(config: PushConfig, params: Mapping[str, float]) -> PushReport:
             await link.wait_vehicle(config.timeouts.heartbeat_s)
             return await push(link, params, backup_dir=config.backup_dir,
                               dry_run=config.dry_run, reboot=config.reboot,
-                              timeouts=config.timeouts, stop=stop)
+                              timeouts=config.timeouts, stop=stop,
+                              armed_modes=config.armed_modes)
     finally:
         for sig in installed:
             loop.remove_signal_handler(sig)
@@ -660,7 +816,8 @@ def format_report(report: PushReport) -> str:
         lines += [f"  {c.name} -> {_fmt(c.new)}: {c.status}" for c in report.rollback]
     lines.append("")
     vehicle = f"vehicle {report.vehicle[0]}/{report.vehicle[1]}" if report.vehicle else "vehicle"
-    lines.append(f"push {report.status.upper().replace('_', ' ')} ({vehicle} on "
+    why = f": {report.refused_because}" if report.refused_because else ""
+    lines.append(f"push {report.status.upper().replace('_', ' ')}{why} ({vehicle} on "
                  f"{report.endpoint})")
     if report.in_doubt:
         lines.append("IN DOUBT (check these on the vehicle): " + ", ".join(report.in_doubt))

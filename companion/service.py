@@ -69,7 +69,8 @@ class RunConfig:
     mqtt_username: str | None = None
     mqtt_password: str | None = field(default=None, repr=False)  # a secret: never printed
     state_dir: Path | None = None
-    backup_dir: Path = Path("backups")
+    backup_dir: Path | None = None  # push backups and reports: default state_dir/backups
+    push_armed_modes: frozenset[int] = frozenset()  # Rover modes a push may go in while armed
     nvf_hz: float = 5.0
     heartbeat_timeout_s: float = 30.0
     stop_after: tuple[State, ...] = ()  # stop once one of these states is reached (demo, tests)
@@ -170,6 +171,9 @@ class Service:
         self._last_mqtt = 0.0
         self._headings: dict[int, Heading] = {}
         self._done = asyncio.Event()
+        self._reference_said = False
+        self._pending: Calibration | None = None  # refused because armed: goes at disarm
+        self._pending_event = asyncio.Event()
 
     def say(self, text: str, severity: int = MAV_SEVERITY_NOTICE) -> None:
         log.info("%s", text)
@@ -198,10 +202,28 @@ class Service:
             n = load_state(self.cfg.state_dir, self.collector)
             if n:
                 self.say(f"resumed with {n} samples from {self.cfg.state_dir}")
-        await self.link.request_streams({**{m: self.cfg.rate_hz for m in STREAMS},
-                                         "GPS_RAW_INT": 5.0, "SYSTEM_TIME": 1.0})
+        rates = await self.link.negotiate_streams({**{m: self.cfg.rate_hz for m in STREAMS},
+                                                   "GPS_RAW_INT": 5.0, "SYSTEM_TIME": 1.0})
+        self.say(f"streams: {rates.summary()}")
         await self.refresh_params()
         self.say(f"collecting from system {vehicle[0]} on {self.cfg.endpoint}")
+
+    async def watch_link(self) -> None:
+        """Say every reconnect and vehicle reboot with what the link asked for again (it does
+        so itself); after a reboot not of our making, read the parameters again."""
+        async for event in self.link.events:
+            self.say(event.text, MAV_SEVERITY_WARNING)
+            c = self.collector
+            if c is not None and c.state != State.PUSHING:
+                with contextlib.suppress(Exception):
+                    await self.refresh_params()
+
+    def announce_reference(self) -> None:
+        """Say once which heading reference the run uses, and why."""
+        c = self.collector
+        if c is not None and c.reference is not None and not self._reference_said:
+            self._reference_said = True
+            self.say(f"heading reference: {c.reference.reason}")
 
     async def refresh_params(self) -> None:
         assert self.collector is not None
@@ -294,6 +316,7 @@ class Service:
 
         c = self.collector
         assert c is not None
+        self.announce_reference()
         if self.cfg.state_dir is not None:
             save_state(self.cfg.state_dir, c)
             report.write_reports(cal, self.cfg.state_dir / "calibration", "live")
@@ -317,6 +340,13 @@ class Service:
             return False  # the swing first; then compass by compass by the vehicle's figure
         return bool(push_selection(cal.compasses, self.cfg.push_limit_deg)[0])
 
+    def push_dir(self) -> Path:
+        """Where push backups and reports go: --backup-dir, else the state directory."""
+        if self.cfg.backup_dir is not None:
+            return self.cfg.backup_dir
+        return self.cfg.state_dir / "backups" if self.cfg.state_dir is not None \
+            else Path("backups")
+
     async def do_push(self, cal: Calibration) -> None:
         from companion.push import push
 
@@ -326,17 +356,57 @@ class Service:
             wanted.update(cal.vehicle.written)  # --set-primary, --write-declination
         for why in left:
             self.say(f"push leaves {why}")
-        result = await push(self.link, wanted, backup_dir=self.cfg.backup_dir,
-                            reboot=self.cfg.reboot, client=self.params)
+        result = await push(self.link, wanted, backup_dir=self.push_dir(),
+                            reboot=self.cfg.reboot, client=self.params,
+                            armed_modes=self.cfg.push_armed_modes)
         self.push_status = str(result.status)
+        await self.after_push(result, wanted, cal)
+
+    async def after_push(self, result: Any, wanted: dict[str, float], cal: Calibration) -> None:
+        """The state that says what the push did; a push refused because the vehicle is armed
+        is kept pending (:meth:`push_when_disarmed`), not counted as a rollback."""
+        last = "; ".join(result.messages[-2:])
+        if result.status == "refused" and result.refused_because == "armed":
+            self._pending = cal
+            self.push_status = "pending"
+            self._pending_event.set()
+            self.set_state(State.PENDING, "waiting to push: disarm")
+            return
+        if result.status == "refused":
+            self.set_state(State.REFUSED, f"push refused: {result.refused_because or last}")
+            return
+        await self.refresh_params()  # keep undoing the *current* correction
         if result.status == "verified":
             self.pushed = wanted
-            await self.refresh_params()  # keep undoing the *current* correction
-            self.set_state(State.VERIFIED, "parameters written and read back")
+            self.set_state(State.VERIFIED, "parameters written and read back"
+                           + (" (armed: compass by compass, EKF yaw reset)" if result.armed
+                              else ""))
+        elif result.status == "rolled_back":
+            self.set_state(State.ROLLED_BACK, f"push rolled back: {last}")
         else:
-            await self.refresh_params()
-            self.set_state(State.ROLLED_BACK, f"push {result.status}: " + "; ".join(
-                result.messages[-2:]))
+            self.set_state(State.FAILED, f"push {result.status}: {last}")
+
+    async def push_when_disarmed(self) -> None:
+        """A pending push goes as soon as the vehicle's HEARTBEAT says it may (disarmed, or
+        armed in one of --push-armed-modes), with the newest calibration that may be pushed."""
+        from companion.link.errors import LinkTimeout
+        from companion.push import armed_refusal
+
+        while True:
+            await self._pending_event.wait()
+            with contextlib.suppress(LinkTimeout):
+                await self.link.wait_heartbeat(self.cfg.heartbeat_timeout_s)
+            c = self.collector
+            if self._pending is None or c is None or c.state != State.PENDING \
+                    or armed_refusal(self.link, self.cfg.push_armed_modes) is not None:
+                continue
+            newest = c.calibration
+            cal = newest if newest is not None and newest.status == "ok" \
+                and self.pushable(newest) else self._pending
+            self._pending = None
+            self._pending_event.clear()
+            self.say("the vehicle may be pushed to now: pushing")
+            await self.do_push(cal)
 
     def show(self, p: Progress) -> None:
         if self.cfg.panel:
@@ -408,7 +478,9 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None) -> RunResult:
             from rich.live import Live
 
             svc._live = stack.enter_context(Live(refresh_per_second=2))
-        tasks = [asyncio.create_task(svc.consume()), asyncio.create_task(svc.solve_loop())]
+        tasks = [asyncio.create_task(svc.consume()), asyncio.create_task(svc.solve_loop()),
+                 asyncio.create_task(svc.watch_link()),
+                 asyncio.create_task(svc.push_when_disarmed())]
         waits = [asyncio.create_task(stop.wait()), asyncio.create_task(svc._done.wait())]
         try:
             await asyncio.wait([*waits, *tasks], timeout=cfg.max_run_s,

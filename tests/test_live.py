@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import logging
 import socket
 
 import aiomqtt
@@ -20,6 +21,7 @@ from companion.outputs.report import all_params
 from sitl import evaluate
 from sitl.scenario import AttitudeErrorConfig
 from sitl.server import SimServer, parse_endpoint
+from tests.helpers.waiting import until
 
 pytest_plugins = ["mqtt_broker"]
 SPEEDUP = 40.0
@@ -101,25 +103,93 @@ def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path):
                       )["status"] == "ok"
 
 
-def test_armed_vehicle_is_refused_and_nothing_written(tmp_path):
-    def arm(sim):
-        sim.params.set("ARMING_CHECK", 0.0)
+def _arm_checks_off(sim):
+    sim.params.set("ARMING_CHECK", 0.0)
+
+
+async def _arm(url, arm: bool = True, mode: int | None = None) -> None:
+    """Arm (or disarm) the vehicle, and set its mode, from a ground station of our own."""
+    from companion.link.mavlink import MavlinkLink
+
+    async with MavlinkLink(url, source_system=250) as link:
+        await link.wait_vehicle(30.0)
+        if mode is not None:
+            await link.send(link.mav.set_mode_encode(1, 1, mode))  # MAV_MODE_FLAG_CUSTOM
+        assert await link.command_long(400, 1.0 if arm else 0.0) == 0  # ARM_DISARM: ACCEPTED
+
+
+def test_armed_vehicle_push_is_pending_until_it_disarms(tmp_path, caplog):
+    """Refused because armed is a pending push, not a rollback: nothing is written while armed,
+    the state says so, and the push goes (verified) once the vehicle disarms. Backups and the
+    report go to the state directory."""
+    caplog.set_level(logging.INFO, "companion.service")
+    sims: list = []
+    while_pending: list[bool] = []
+
+    def before(sim):
+        _arm_checks_off(sim)
+        sims.append(sim)
+
+    def said(text: str) -> bool:
+        return any(text in r.getMessage() for r in caplog.records)
 
     async def body(url):
-        from companion.link.mavlink import MavlinkLink
+        await _arm(url)
+        task = asyncio.create_task(service.run(service.RunConfig(
+            endpoint=url, push=True, push_limit_deg=0.5, solve_period_s=1.0,
+            state_dir=tmp_path / "state", max_run_s=150.0,
+            stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED, State.REFUSED))))
+        await until(lambda: said("PENDING: waiting to push: disarm"), 120.0, "PENDING")
+        sim = sims[0]
+        while_pending.append(sim.params.snapshot() == {**sim.initial_params,
+                                                       "ARMING_CHECK": 0.0})
+        await _arm(url, arm=False)
+        return await task
 
-        async with MavlinkLink(url, source_system=250) as link:
-            await link.wait_vehicle(10.0)
-            await link.command_long(400, 1.0)  # MAV_CMD_COMPONENT_ARM_DISARM
+    sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body, before=before))
+    assert while_pending == [True]  # pending, and nothing written while armed
+    assert result.state == State.VERIFIED and result.push_status == "verified"
+    assert not sim.armed
+    final = sim.params.snapshot()
+    for name, value in result.pushed_params.items():
+        assert np.float32(final[name]) == np.float32(value), name
+    backups = list((tmp_path / "state" / "backups").glob("backup-*.param"))
+    reports = list((tmp_path / "state" / "backups").glob("push-*.json"))
+    assert len(backups) == 1  # the refused push backed nothing up: it wrote nothing
+    statuses = sorted((json.loads(r.read_text())["status"], json.loads(r.read_text())[
+        "refused_because"]) for r in reports)
+    assert statuses == [("refused", "armed"), ("verified", "")]
+
+
+def test_armed_mode_pushes_compass_by_compass_with_a_yaw_reset(tmp_path):
+    """--push-armed-modes MANUAL: armed in MANUAL, the push goes at once, each compass out of
+    use while its parameters are written, then EK3_SRC1_YAW 3 -> 0 -> 3 (the EKF's yaw reset);
+    everything verified and the use flags and the yaw source as they were."""
+    from companion.push import parse_modes
+
+    def before(sim):
+        _arm_checks_off(sim)
+        sim.params.set("EK3_SRC1_YAW", 3.0)  # GPS yaw, compass fallback: the reset matters
+
+    async def body(url):
+        await _arm(url, mode=0)  # MANUAL
         return await service.run(service.RunConfig(
             endpoint=url, push=True, push_limit_deg=0.5, solve_period_s=1.0,
-            backup_dir=tmp_path / "b", max_run_s=60.0,
-            stop_after=(State.VERIFIED, State.ROLLED_BACK)))
+            push_armed_modes=parse_modes("MANUAL,HOLD"), state_dir=tmp_path / "state",
+            max_run_s=150.0,
+            stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED, State.REFUSED,
+                        State.PENDING)))
 
-    sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body, before=arm))
+    sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body, before=before))
     assert sim.armed
-    assert result.push_status == "refused" and result.state == State.ROLLED_BACK
-    assert sim.params.snapshot() == {**sim.initial_params, "ARMING_CHECK": 0.0}
+    assert result.state == State.VERIFIED, result.state
+    final = sim.params.snapshot()
+    for name, value in result.pushed_params.items():
+        assert np.float32(final[name]) == np.float32(value), name
+    assert final["EK3_SRC1_YAW"] == 3.0 and final["COMPASS_USE"] == 1.0
+    report = json.loads(next((tmp_path / "state" / "backups").glob("push-*.json")).read_text())
+    assert report["armed"] and report["yaw_reset"]
+    assert any("written while out of use" in m for m in report["messages"])
 
 
 def test_restart_resumes_from_the_state_dir(tmp_path):
@@ -156,13 +226,25 @@ def test_nmea_and_mqtt_outputs(tmp_path, broker):
                 data = await loop.sock_recv(udp, 1024)
                 got["nmea"].append(data.decode())
 
-        tasks = [asyncio.create_task(watch()), asyncio.create_task(listen())]
+        def seen_all() -> bool:
+            return bool(got["heading"] and got["calibration"] and {"HDG", "HDM", "HDT", "THS"}
+                        <= {s[3:6] for s in got["nmea"]}
+                        and any(s["state"] == "READY" for s in got["status"]))
+
+        stop = asyncio.Event()
+
+        async def stop_when_seen():  # an event, not a fixed time: the machine may be loaded
+            await until(seen_all, 120.0, "every output")
+            stop.set()
+
+        tasks = [asyncio.create_task(watch()), asyncio.create_task(listen()),
+                 asyncio.create_task(stop_when_seen())]
         await asyncio.sleep(0.3)
         try:
-            return await service.run(service.RunConfig(  # runs on a while after READY
+            return await service.run(service.RunConfig(  # runs on until every output is seen
                 endpoint=url, solve_period_s=1.0, nmea=f"udp:127.0.0.1:{nmea_port}",
                 nmea_rate_hz=10.0, mqtt=f"mqtt://{broker.host}:{broker.port}/companion",
-                max_run_s=8.0))
+                max_run_s=150.0), stop)
         finally:
             await asyncio.sleep(0.5)
             for t in tasks:

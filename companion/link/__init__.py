@@ -1,8 +1,10 @@
 """The asyncio MAVLink link to the autopilot and the parameter protocol client.
 
 ``endpoint``  connection strings and byte transports (TCP, UDP in/out, serial)
-``mavlink``   :class:`MavlinkLink`: heartbeat, parsing, vehicle tracking, reconnects, commands
+``mavlink``   :class:`MavlinkLink`: heartbeat, parsing, vehicle tracking, reconnects (streams
+              asked again and measured), commands
 ``params``    :class:`ParamClient`: PARAM_REQUEST_READ / PARAM_SET with echo check
+``statustext`` STATUSTEXT in ASCII, 50 characters a piece, split between words
 ``signing``   MAVLink 2 signing: key from a passphrase, timestamps, the checking parser
 ``errors``    :class:`LinkError`, :class:`LinkTimeout`
 """

@@ -22,7 +22,12 @@ What the link does in the background (one ``asyncio.TaskGroup``, cancelled on ex
   ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``;
 - declares the connection lost on TCP EOF / reset, or when the vehicle has been silent for
   ``vehicle_timeout_s`` on UDP and serial (they have no end of their own), and reconnects with
-  exponential back-off. The link object, its subscriptions and the vehicle identity survive.
+  exponential back-off. The link object, its subscriptions and the vehicle identity survive;
+- after a reconnect, or a vehicle reboot seen on a link that stayed up (its boot clock went
+  back), asks again for every stream :meth:`MavlinkLink.request_streams` was given — ArduPilot
+  starts every stream at its default rate after a restart — measures the rates it answers with
+  and puts a :class:`LinkEvent` ("reconnected", what was re-requested, the rates measured) on
+  :attr:`MavlinkLink.events`.
 
 Every decoded message goes to :attr:`MavlinkLink.messages` (bounded; when the consumer falls
 behind, the oldest are dropped and counted) and to any :meth:`MavlinkLink.subscribe` inbox whose
@@ -36,7 +41,7 @@ import asyncio
 import collections
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self, TypeAlias
@@ -54,8 +59,9 @@ from companion.link.endpoint import (
 from companion.link.errors import LinkError, LinkTimeout
 from companion.link.signing import SigningParser, frame_is_signed, new_signing, raise_timestamp
 
-__all__ = ["AUTOPILOT_COMPONENT", "STREAM_OF_MESSAGE", "LinkStats", "MavlinkLink", "Message",
-           "Subscription", "enum_name", "mavlink", "message_id"]
+__all__ = ["AUTOPILOT_COMPONENT", "STREAM_OF_MESSAGE", "LinkEvent", "LinkStats", "MavlinkLink",
+           "Message", "StreamRates", "Subscription", "enum_name", "mavlink", "message_id",
+           "message_name"]
 log = logging.getLogger(__name__)
 
 # A decoded pymavlink message (MAVLink_<name>_message): its fields are attributes by type.
@@ -99,6 +105,11 @@ STREAM_OF_MESSAGE: dict[int, int] = {
 }
 
 
+# the vehicle's boot clock going back by more than this on a link that stayed up: a reboot
+REBOOT_STEP_S = 2.0
+_CLOCK_MESSAGES = frozenset(("SYSTEM_TIME", "ATTITUDE"))
+
+
 def message_id(message: int | str) -> int:
     """A message id from an id or a name (``"RAW_IMU"`` -> 27)."""
     if isinstance(message, int):
@@ -109,10 +120,66 @@ def message_id(message: int | str) -> int:
     return int(mid)
 
 
+def message_name(mid: int) -> str:
+    """``27`` -> ``"RAW_IMU"`` (or the number)."""
+    cls = mavlink.mavlink_map.get(mid)
+    return str(cls.msgname) if cls is not None else str(mid)
+
+
+def _boot_time_s(msg: Message) -> float | None:
+    """The vehicle's clock in a message that carries it (ms or µs since boot)."""
+    t = getattr(msg, "time_boot_ms", None)
+    if t is not None:
+        return float(t) * 1e-3
+    if msg.get_type() in ("RAW_IMU", "SCALED_IMU"):
+        return float(msg.time_usec) * 1e-6
+    t = getattr(msg, "time_usec", None)
+    return float(t) * 1e-6 if t is not None else None
+
+
 def enum_name(enum: str, value: int) -> str:
     """``enum_name("MAV_RESULT", 0)`` -> ``"MAV_RESULT_ACCEPTED"`` (or the number)."""
     entry = mavlink.enums.get(enum, {}).get(value)
     return entry.name if entry is not None else str(value)
+
+
+@dataclass(frozen=True)
+class StreamRates:
+    """Streams asked for and the rates the vehicle answered with (Hz of the vehicle's clock:
+    under SITL's --speedup the same as on a real vehicle)."""
+
+    wanted_hz: dict[int, float]
+    how: dict[int, str]  # message id -> "interval" | "stream" | "failed"
+    measured_hz: dict[int, float]  # 0.0: none seen within the window
+
+    def short(self) -> list[int]:
+        """Messages that come at less than half the rate asked for."""
+        return [m for m, hz in self.wanted_hz.items()
+                if hz > 0 and self.measured_hz.get(m, 0.0) < 0.5 * hz]
+
+    def summary(self) -> str:
+        """``RAW_IMU 20.0 Hz (asked 20), ...``."""
+        return ", ".join(f"{message_name(m)} {self.measured_hz.get(m, 0.0):.1f} Hz"
+                         + (f" (asked {hz:g})" if abs(self.measured_hz.get(m, 0.0) - hz) > 0.2 * hz
+                            else "") for m, hz in self.wanted_hz.items() if hz > 0)
+
+    def requested(self) -> str:
+        """``RAW_IMU, ATTITUDE at 20 Hz, GPS_RAW_INT at 5 Hz``."""
+        by_rate: dict[float, list[str]] = {}
+        for m, hz in self.wanted_hz.items():
+            by_rate.setdefault(hz, []).append(message_name(m))
+        return ", ".join(f"{', '.join(names)} at {hz:g} Hz" for hz, names in by_rate.items())
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """Something the application should say: ``kind`` "reconnected" (the transport came back)
+    or "rebooted" (the vehicle restarted on a link that stayed up), with the streams asked for
+    again and their measured rates (None when the vehicle was not heard in time)."""
+
+    kind: str
+    text: str
+    streams: StreamRates | None
 
 
 @dataclass(frozen=True)
@@ -198,7 +265,7 @@ class MavlinkLink:
                  reconnect_backoff_s: tuple[float, float] = (0.5, 8.0),
                  vehicle_timeout_s: float = 5.0, queue_size: int = 1024,
                  connect_timeout_s: float = 5.0, signing_key: bytes | None = None,
-                 signing_link_id: int = 0) -> None:
+                 signing_link_id: int = 0, restore_timeout_s: float = 30.0) -> None:
         self.endpoint = parse_endpoint(endpoint) if isinstance(endpoint, str) else endpoint
         if not (1 <= source_system <= 255 and 0 <= source_component <= 255):
             raise ValueError("source_system is 1..255 and source_component 0..255")
@@ -211,6 +278,7 @@ class MavlinkLink:
         self.reconnect_backoff_s = (float(lo), float(hi))
         self.vehicle_timeout_s = vehicle_timeout_s
         self.connect_timeout_s = connect_timeout_s
+        self.restore_timeout_s = restore_timeout_s  # for the vehicle after a reconnect
         # packing (our sequence numbers); message constructors: link.mav.heartbeat_encode(...)
         self.mav = mavlink.MAVLink(_Writer(self), source_system, source_component)
         # one signing state for sending and parsing, kept across reconnects (replays stay
@@ -238,6 +306,10 @@ class MavlinkLink:
         self._last_seq: dict[tuple[int, int], int] = {}
         self._counts = collections.Counter[str]()
         self._by_type = collections.Counter[str]()  # messages received per type (stream rates)
+        self._wanted_hz: dict[int, float] = {}  # streams asked for, asked again after a restart
+        self._events = Subscription(None, 64)  # LinkEvents, for the application to say
+        self._restore_task: asyncio.Task[None] | None = None
+        self._vehicle_boot_s: float | None = None  # the vehicle's clock on this connection
 
     def _new_parser(self) -> Any:
         return SigningParser(self._signing)
@@ -263,8 +335,9 @@ class MavlinkLink:
 
     async def __aexit__(self, exc_type: type[BaseException] | None,
                         exc: BaseException | None, tb: TracebackType | None) -> None:
-        for task in self._tasks:
-            task.cancel()
+        for task in [*self._tasks, self._restore_task]:
+            if task is not None:
+                task.cancel()
         try:
             if self._task_group is not None:
                 # Our loops never fail; the caller's exception is not the group's business.
@@ -274,6 +347,7 @@ class MavlinkLink:
             self._detach("link closed")
             for sub in self._subscriptions:
                 sub.close()
+            self._events.close()
 
     # --- state -------------------------------------------------------------------------------
 
@@ -281,6 +355,12 @@ class MavlinkLink:
     def messages(self) -> Subscription:
         """Every decoded message: ``async for msg in link.messages``."""
         return self._messages
+
+    @property
+    def events(self) -> Subscription:
+        """:class:`LinkEvent` s — reconnected, the vehicle rebooted — with the streams asked for
+        again and their rates: ``async for event in link.events: print(event.text)``."""
+        return self._events
 
     @property
     def connected(self) -> bool:
@@ -452,6 +532,10 @@ class MavlinkLink:
         fallback: dict[int, float] = {}  # stream id -> rate_hz
         for message, rate_hz in rates_hz.items():
             mid = message_id(message)
+            if rate_hz > 0:
+                self._wanted_hz[mid] = float(rate_hz)  # asked again after a restart
+            else:
+                self._wanted_hz.pop(mid, None)
             interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz  # -1: stop; 0 would be default
             try:
                 result = await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mid,
@@ -484,6 +568,81 @@ class MavlinkLink:
                 await asyncio.sleep(0.02)
         return how
 
+    async def measure_rates(self, messages: Iterable[int | str], *, span_s: float = 2.0,
+                            timeout_s: float = 8.0) -> dict[int, float]:
+        """Rates (Hz of the vehicle's clock) at which ``messages`` arrive from the vehicle,
+        each over ``span_s`` of its clock or what came within ``timeout_s`` (0.0: fewer than
+        two). A message repeated with the same stamp counts once."""
+        mids = [message_id(m) for m in messages]
+        names = {message_name(m): m for m in mids}
+        stamps: dict[str, list[float]] = {n: [] for n in names}
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        with self.subscribe(*names, maxsize=4096) as inbox:
+            while any(len(ts) < 2 or ts[-1] - ts[0] < span_s for ts in stamps.values()):
+                try:
+                    async with asyncio.timeout_at(deadline):
+                        msg = await inbox.get()
+                except TimeoutError:
+                    break
+                if self._vehicle is not None and msg.get_srcSystem() != self._vehicle[0]:
+                    continue
+                t = _boot_time_s(msg)
+                ts = stamps[msg.get_type()]
+                t = loop.time() if t is None else t
+                if ts and t < ts[-1] - 1.0:
+                    ts.clear()  # the vehicle restarted meanwhile
+                elif ts and t <= ts[-1]:
+                    continue
+                ts.append(t)
+        return {names[n]: (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) >= 2 else 0.0
+                for n, ts in stamps.items()}
+
+    async def negotiate_streams(self, rates_hz: Mapping[int | str, float], *,
+                                span_s: float = 2.0, timeout_s: float = 8.0) -> StreamRates:
+        """:meth:`request_streams`, then :meth:`measure_rates`; what comes at less than half
+        the rate asked for is asked once more (a request lost) and measured again. ArduPilot
+        caps rates at what its loop and link give (SITL: about 22 Hz at SCHED_LOOP_RATE 50):
+        the result says what it answered."""
+        wanted = {message_id(m): float(hz) for m, hz in rates_hz.items()}
+        how = await self.request_streams(wanted)
+        on = [m for m, hz in wanted.items() if hz > 0]
+        measured = await self.measure_rates(on, span_s=span_s, timeout_s=timeout_s)
+        short = StreamRates(wanted, how, measured).short()
+        if short:
+            log.info("asking again for %s", ", ".join(map(message_name, short)))
+            how.update(await self.request_streams({m: wanted[m] for m in short}))
+            measured.update(await self.measure_rates(short, span_s=span_s, timeout_s=timeout_s))
+        return StreamRates(wanted, how, measured)
+
+    def _schedule_restore(self, kind: str) -> None:
+        if self._task_group is None or self._closed:
+            return
+        if self._restore_task is not None and not self._restore_task.done():
+            self._restore_task.cancel()
+        self._restore_task = self._task_group.create_task(self._restore_streams(kind))
+
+    async def _restore_streams(self, kind: str) -> None:
+        """After a reconnect or a reboot: the streams asked for, again, and their rates."""
+        where = (f"reconnected to {self.endpoint}" if kind == "reconnected"
+                 else f"vehicle rebooted (on {self.endpoint})")
+        try:
+            await self.wait_heartbeat(self.restore_timeout_s)
+            if not self._wanted_hz:
+                event = LinkEvent(kind, where, None)
+            else:
+                rates = await self.negotiate_streams(dict(self._wanted_hz))
+                event = LinkEvent(kind, f"{where}: re-requested {rates.requested()}; "
+                                        f"measured {rates.summary()}", rates)
+        except LinkError as exc:  # LinkTimeout included
+            event = LinkEvent(kind, f"{where}, but the streams were not re-requested: {exc}",
+                              None)
+        except Exception as exc:  # noqa: BLE001 (a background task must not end the link)
+            log.exception("restoring streams")
+            event = LinkEvent(kind, f"{where}, but restoring the streams failed: {exc}", None)
+        log.warning("%s", event.text)
+        self._events.offer(event)
+
     # --- background --------------------------------------------------------------------------
 
     def _attach(self, transport: Transport) -> None:
@@ -491,6 +650,7 @@ class MavlinkLink:
         self._parser = self._new_parser()  # no half frame carried over from the last connection
         self._last_seq.clear()
         self._heard_on_connection = False
+        self._vehicle_boot_s = None
         self._warned_signing.clear()
         self._connected.set()
         log.info("connected to %s", self.endpoint)
@@ -520,6 +680,7 @@ class MavlinkLink:
                     continue
                 self._counts["reconnects"] += 1
                 self._attach(current)
+                self._schedule_restore("reconnected")
                 delay = lo
             reason = await self._pump(current)
             self._detach(reason)
@@ -586,6 +747,11 @@ class MavlinkLink:
             self._last_seq[src] = seq
         if mtype == "HEARTBEAT":
             self._on_heartbeat(msg, src)
+        elif mtype in _CLOCK_MESSAGES and src == self._vehicle:
+            t = msg.time_boot_ms * 1e-3
+            if self._vehicle_boot_s is not None and t < self._vehicle_boot_s - REBOOT_STEP_S:
+                self._schedule_restore("rebooted")  # its streams are back at their defaults
+            self._vehicle_boot_s = t
         for sub in self._subscriptions:
             sub.offer(msg)
 
