@@ -136,10 +136,10 @@ def test_armed_vehicle_push_is_pending_until_it_disarms(tmp_path, caplog):
     async def body(url):
         await _arm(url)
         task = asyncio.create_task(service.run(service.RunConfig(
-            endpoint=url, push=True, push_limit_deg=0.5, solve_period_s=1.0,
-            state_dir=tmp_path / "state", max_run_s=150.0,
+            endpoint=url, push=True, push_limit_deg=0.5, push_min_span_deg=1.0,
+            solve_period_s=1.0, state_dir=tmp_path / "state", max_run_s=400.0,
             stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED, State.REFUSED))))
-        await until(lambda: said("PENDING: waiting to push: disarm"), 120.0, "PENDING")
+        await until(lambda: said("PENDING: waiting to push: disarm"), 300.0, "PENDING")
         sim = sims[0]
         while_pending.append(sim.params.snapshot() == {**sim.initial_params,
                                                        "ARMING_CHECK": 0.0})
@@ -174,9 +174,9 @@ def test_armed_mode_pushes_compass_by_compass_with_a_yaw_reset(tmp_path):
     async def body(url):
         await _arm(url, mode=0)  # MANUAL
         return await service.run(service.RunConfig(
-            endpoint=url, push=True, push_limit_deg=0.5, solve_period_s=1.0,
-            push_armed_modes=parse_modes("MANUAL,HOLD"), state_dir=tmp_path / "state",
-            max_run_s=150.0,
+            endpoint=url, push=True, push_limit_deg=0.5, push_min_span_deg=1.0,
+            solve_period_s=1.0, push_armed_modes=parse_modes("MANUAL,HOLD"),
+            state_dir=tmp_path / "state", max_run_s=400.0,
             stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED, State.REFUSED,
                         State.PENDING)))
 

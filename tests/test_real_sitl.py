@@ -1,0 +1,210 @@
+"""The live companion beside real ArduPilot SITL (ArduRover motorboat, ../shared/ardupilot-sitl).
+
+Skipped with the reason where that simulator is absent. Each test starts its own simulator on a
+free SITL_INSTANCE at SPEEDUP times real time and kills its process group at the end; every
+wait is for an event with a generous limit. The figures each test prints (heading error against
+SIMSTATE, rates, reconnects) are quoted in the notes; ``-s`` shows them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import service
+from companion.link.mavlink import MavlinkLink, message_id
+from companion.live import State
+from companion.push import PushTimeouts, push
+from tests.helpers import ardupilot_sitl as ap
+from tests.helpers.waiting import until
+
+SPEEDUP = 10.0  # simulated s per wall s; SITL holds it on a loaded 2-core machine
+RATE_HZ = 10.0  # the companion's streams (of the vehicle's clock)
+pytestmark = pytest.mark.skipif(ap.unavailable() is not None, reason=str(ap.unavailable()))
+
+
+def run(coro, timeout_s: float = 300.0):
+    async def bounded():
+        async with asyncio.timeout(timeout_s):
+            return await coro
+    return asyncio.run(bounded())
+
+
+def said(caplog: pytest.LogCaptureFixture, text: str) -> list[str]:
+    return [r.getMessage() for r in caplog.records if text in r.getMessage()]
+
+
+async def _sea(gcs: ap.Gcs, *, errors: bool = True) -> None:
+    """Waves, compass 1 disturbed, armed (forced) and circling."""
+    await gcs.set_params({"ARMING_CHECK": 0.0, **ap.WAVES,
+                          **(ap.injected_errors() if errors else {})})
+    await gcs.wait_gps()
+    await gcs.arm()
+    gcs.drive()
+
+
+async def _declination_deg(gcs: ap.Gcs) -> float:
+    return math.degrees((await gcs.read(["COMPASS_DEC"]))["COMPASS_DEC"])
+
+
+def test_streams_are_negotiated_as_sitl_answers_them(tmp_path: Path) -> None:
+    """SET_MESSAGE_INTERVAL is ACCEPTED for every stream the companion needs and SITL sends
+    them at the rates asked for (its own clock), SCALED_IMU3 whatever it gives."""
+    asked = {"RAW_IMU": RATE_HZ, "SCALED_IMU2": RATE_HZ, "SCALED_IMU3": RATE_HZ,
+             "ATTITUDE": RATE_HZ, "GPS_RAW_INT": 5.0}
+
+    async def main():
+        async with MavlinkLink(sitl.url) as link:
+            await link.wait_vehicle(60.0)
+            return await link.negotiate_streams(asked)
+
+    with ap.ArduPilotSitl.start(tmp_path, speedup=SPEEDUP) as sitl:
+        rates = run(main())
+    print(f"\nSITL streams: {rates.summary()}")
+    assert set(rates.how.values()) == {"interval"}, rates.how
+    for name in ("RAW_IMU", "SCALED_IMU2", "ATTITUDE"):
+        assert abs(rates.measured_hz[message_id(name)] - RATE_HZ) < 0.2 * RATE_HZ, rates
+    assert 3.0 < rates.measured_hz[message_id("GPS_RAW_INT")] < 7.0, rates
+    assert rates.measured_hz[message_id("SCALED_IMU3")] > 0.5, rates
+
+
+def test_live_push_at_sea_pending_until_disarmed_then_heading_against_simstate(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """At sea (waves, circles, compass 1 disturbed, EK3_SRC1_YAW = 1): the companion chooses the
+    yaw-free reference, becomes READY, and its push — refused while the boat is armed — waits
+    (PENDING) and goes, verified, when the boat disarms. Then, circling again, the heading of
+    each compass against SIMSTATE: compass 1 much better than before."""
+    caplog.set_level(logging.INFO, "companion")
+    t0 = time.monotonic()
+
+    async def main():
+        async with ap.Gcs(sitl) as gcs:
+            await _sea(gcs)
+            dec = await _declination_deg(gcs)
+            initial = await gcs.read(["COMPASS_OFS_X", "COMPASS_OFS_Y", "COMPASS_DIA_X"])
+            companion = asyncio.create_task(service.run(service.RunConfig(
+                endpoint=sitl.url, rate_hz=RATE_HZ, push=True, reboot=True,
+                push_limit_deg=0.3, solve_period_s=1.0, state_dir=tmp_path / "state",
+                max_run_s=240.0, stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED,
+                                             State.REFUSED))))
+            before = await gcs.record(60.0)
+            await until(lambda: bool(said(caplog, "PENDING: waiting to push: disarm"))
+                        or companion.done(), 240.0, "the pending push", poll_s=0.2)
+            assert not companion.done(), companion.result()
+            while_pending = await gcs.read(list(initial))
+            gcs.stop_driving()
+            await gcs.arm(False)
+            result = await companion
+            wanted = {n: v for n, v in result.pushed_params.items()}
+            on_vehicle = await gcs.read(list(wanted))
+            await gcs.arm()
+            gcs.drive()
+            after = await gcs.record(90.0)
+            return result, before, after, dec, while_pending == initial, wanted, on_vehicle
+
+    with ap.ArduPilotSitl.start(tmp_path / "sitl", speedup=SPEEDUP) as sitl:
+        result, before, after, dec, while_pending, wanted, on_vehicle = run(main(), 420.0)
+    wall_s = time.monotonic() - t0
+    assert said(caplog, "heading reference: yaw-free solve"), "the reference was not named"
+    assert result.calibration is not None
+    assert result.calibration.reference.yaw_source == "none"  # EK3_SRC1_YAW = 1: circular
+    assert while_pending, "parameters were written while the boat was armed"
+    assert said(caplog, "the vehicle is armed: disarm it before pushing parameters")
+    assert result.state == State.VERIFIED and result.push_status == "verified", result.state
+    for name, value in wanted.items():
+        assert np.float32(on_vehicle[name]) == np.float32(value), name
+    rms = {i: (before.heading_rms_deg(i, dec), after.heading_rms_deg(i, dec))
+           for i in sorted(after.mags)}
+    print(f"\nheading against SIMSTATE, RMS before -> after the push (deg): "
+          + ", ".join(f"compass {i}: {b:.2f} -> {a:.2f}" for i, (b, a) in rms.items())
+          + f"; spans {before.heading_span_deg():.0f} / {after.heading_span_deg():.0f} deg"
+          + f"; wall {wall_s:.0f} s")
+    b1, a1 = rms[1]
+    assert b1 > 5.0, rms  # the injected error is there
+    assert a1 < min(0.25 * b1, 3.0), rms  # and mostly gone
+    for index in (2, 3):
+        assert rms[index][1] < 3.0, rms  # the exact ones not wrecked (do no harm: elsewhere)
+
+
+def test_custom_orientation_push_reboots_reconnects_and_reverifies(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A custom orientation takes effect at boot: the push reboots SITL, which closes TCP; the
+    link reconnects, says so, asks for its streams again and measures them, and the push
+    re-reads every parameter after the boot."""
+    caplog.set_level(logging.INFO, "companion")
+    params = {"CUST_ROT_ENABLE": 1.0, "CUST_ROT1_ROLL": 0.0, "CUST_ROT1_PITCH": 0.0,
+              "CUST_ROT1_YAW": 1.5, "COMPASS_ORIENT": 101.0}
+
+    async def main():
+        async with MavlinkLink(sitl.url) as link:
+            await link.wait_vehicle(60.0)
+            await link.request_streams({"RAW_IMU": RATE_HZ, "ATTITUDE": RATE_HZ})
+            report = await push(link, params, backup_dir=tmp_path / "backups", reboot=True,
+                                timeouts=PushTimeouts(reboot_s=120.0))
+            event = await asyncio.wait_for(link.events.get(), 120.0)
+            return report, event, link.stats.reconnects
+
+    with ap.ArduPilotSitl.start(tmp_path / "sitl", speedup=SPEEDUP) as sitl:
+        report, event, reconnects = run(main())
+    print(f"\nreboot push: {report.status}, rebooted {report.rebooted}; {event.text}")
+    assert report.status == "verified" and report.needs_reboot and report.rebooted, report
+    assert all(c.readback is not None and np.float32(c.readback) == np.float32(c.new)
+               for c in report.params if c.status == "ok"), report.params
+    assert reconnects >= 1 and event.kind == "reconnected"
+    assert event.streams is not None
+    for name in ("RAW_IMU", "ATTITUDE"):
+        assert event.streams.measured_hz[message_id(name)] > 0.5 * RATE_HZ, event.text
+    assert "re-requested RAW_IMU, ATTITUDE at 10 Hz" in event.text
+
+
+def test_sitl_killed_and_restarted_mid_run(tmp_path: Path, caplog: pytest.LogCaptureFixture,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """SITL killed (SIGKILL to its process group) while the companion collects, then started
+    again on the same ports: the companion reconnects, says so with what it asked for again
+    and the rates it measured (SITL restarts every stream at its default), and collects on."""
+    caplog.set_level(logging.INFO, "companion")
+    stop = asyncio.Event()
+
+    def samples() -> list[int]:
+        out = capsys.readouterr().out
+        found = [int(line.split("compass 1: ")[1].split(" ")[0]) for line in out.splitlines()
+                 if "] compass 1: " in line]
+        seen.extend(found)
+        return seen
+
+    seen: list[int] = []
+
+    async def main():
+        async with ap.Gcs(sitl) as gcs:
+            await _sea(gcs, errors=False)
+            companion = asyncio.create_task(service.run(service.RunConfig(
+                endpoint=sitl.url, rate_hz=RATE_HZ, solve_period_s=1.0, max_run_s=300.0),
+                stop))
+            await until(lambda: bool(samples()) and samples()[-1] > 300, 120.0,
+                        "samples before the kill", poll_s=0.2)
+            before = samples()[-1]
+            sitl.restart()  # killed, then a fresh one (its defaults: -w)
+            await until(lambda: bool(said(caplog, "reconnected to")), 120.0, "reconnected",
+                        poll_s=0.2)
+            await _sea(gcs, errors=False)  # the new simulator: armed and circling again
+            await until(lambda: samples()[-1] > before + 300, 120.0,
+                        "samples after the restart", poll_s=0.2)
+            stop.set()
+            await companion
+            return before, samples()[-1]
+
+    with ap.ArduPilotSitl.start(tmp_path / "sitl", speedup=SPEEDUP) as sitl:
+        before, after = run(main(), 400.0)
+    text = said(caplog, "reconnected to")[0]
+    print(f"\nkilled at {before} samples, {after} at the end; {text}")
+    assert "re-requested RAW_IMU, SCALED_IMU2, SCALED_IMU3, ATTITUDE at 10 Hz" in text
+    measured = {part.split(" ")[0]: float(part.split(" ")[1])
+                for part in text.split("measured ")[1].split(", ")}
+    assert measured["RAW_IMU"] > 0.5 * RATE_HZ and measured["ATTITUDE"] > 0.5 * RATE_HZ, text
+    assert after > before + 300
