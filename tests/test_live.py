@@ -18,6 +18,7 @@ import sitl
 from companion import cli, service
 from companion.live import State
 from companion.outputs.report import all_params
+from companion.pipeline import Settings
 from sitl import evaluate
 from sitl.scenario import AttitudeErrorConfig
 from sitl.server import SimServer, parse_endpoint
@@ -163,8 +164,10 @@ def test_armed_vehicle_push_is_pending_until_it_disarms(tmp_path, caplog):
 
 def test_armed_mode_pushes_compass_by_compass_with_a_yaw_reset(tmp_path):
     """--push-armed-modes MANUAL: armed in MANUAL, the push goes at once, each compass out of
-    use while its parameters are written, then EK3_SRC1_YAW 3 -> 0 -> 3 (the EKF's yaw reset);
-    everything verified and the use flags and the yaw source as they were."""
+    use while its parameters are written (no custom orientation: that would need a reboot,
+    refused while armed — PENDING), then EK3_SRC1_YAW 3 -> 0 -> 3 (the EKF's yaw reset);
+    everything verified and the use flags and the yaw source as they were.
+    """
     from companion.push import parse_modes
 
     def before(sim):
@@ -176,6 +179,7 @@ def test_armed_mode_pushes_compass_by_compass_with_a_yaw_reset(tmp_path):
         return await service.run(service.RunConfig(
             endpoint=url, push=True, push_limit_deg=0.5, push_min_span_deg=1.0,
             solve_period_s=1.0, push_armed_modes=parse_modes("MANUAL,HOLD"),
+            settings=Settings(max_dropped_rotation_deg=5.0),  # no custom orientation (boot)
             state_dir=tmp_path / "state", max_run_s=400.0,
             stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED, State.REFUSED,
                         State.PENDING)))

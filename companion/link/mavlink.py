@@ -107,6 +107,7 @@ STREAM_OF_MESSAGE: dict[int, int] = {
 
 # the vehicle's boot clock going back by more than this on a link that stayed up: a reboot
 REBOOT_STEP_S = 2.0
+YIELD_EVERY = 32  # ``async for`` over a Subscription gives the loop back this often
 _CLOCK_MESSAGES = frozenset(("SYSTEM_TIME", "ATTITUDE"))
 
 
@@ -212,6 +213,7 @@ class Subscription:
         self._items: collections.deque[Message] = collections.deque(maxlen=maxsize)
         self._ready = asyncio.Event()
         self._closed = False
+        self._served = 0
 
     def offer(self, msg: Message) -> None:
         if self.types is not None and msg.get_type() not in self.types:
@@ -243,6 +245,12 @@ class Subscription:
         return self
 
     async def __anext__(self) -> Message:
+        self._served += 1
+        if self._served % YIELD_EVERY == 0:
+            # a consumer slower than the vehicle would otherwise never give the event loop
+            # back while items wait: the link would not read, and a PARAM_SET echo or a
+            # COMMAND_ACK would wait behind seconds of stream data
+            await asyncio.sleep(0)
         return await self.get()
 
 

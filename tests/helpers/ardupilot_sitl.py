@@ -262,7 +262,13 @@ class Gcs:
         await self.link.__aexit__(None, None, None)
 
     async def streams(self) -> None:
-        """The truth and the compasses on this channel (asked again after a restart)."""
+        """The truth and the compasses on this channel, and nothing else: SITL's default
+        streams at 10x would cost this process (the companion's too) parsing time and the
+        simulator's link its room (asked again after a restart by the link itself)."""
+        sysid, compid = self.link.vehicle or (1, 1)
+        for _ in range(3):
+            self.link.send_nowait(self.link.mav.request_data_stream_encode(
+                sysid, compid, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
         await self.link.request_streams({"SIMSTATE": self.rate_hz, "ATTITUDE": self.rate_hz,
                                          "RAW_IMU": self.rate_hz, "SCALED_IMU2": self.rate_hz,
                                          "SCALED_IMU3": self.rate_hz, "GPS_RAW_INT": 2.0},
@@ -358,3 +364,54 @@ def injected_errors() -> dict[str, float]:
     return {"SIM_MAG1_OFS_X": 60.0, "SIM_MAG1_OFS_Y": -45.0, "SIM_MAG1_OFS_Z": 30.0,
             "SIM_MAG1_DIA_X": 1.06, "SIM_MAG1_DIA_Y": 0.95, "SIM_MAG1_DIA_Z": 1.02,
             "SIM_MAG1_ODI_X": 0.03, "SIM_MAG1_ODI_Y": -0.02, "SIM_MAG1_ODI_Z": 0.01}
+
+
+class CompanionProcess:
+    """``companion run ARGS`` in its own process (its own share of the CPU, as beside a real
+    vehicle); its output lines collected as they come."""
+
+    def __init__(self, *args: str, cwd: Path = ROOT) -> None:
+        import sys
+        import threading
+
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen([sys.executable, "-m", "companion", "run", *args], cwd=cwd,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     stdin=subprocess.DEVNULL)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def said(self, text: str) -> list[str]:
+        return [line for line in list(self.lines) if text in line]
+
+    async def wait_for(self, *texts: str, timeout_s: float) -> str:
+        """The first output line holding one of ``texts``; AssertionError after ``timeout_s``
+        or when the process ends first."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while True:
+            for line in list(self.lines):
+                if any(t in line for t in texts):
+                    return line
+            if self.proc.poll() is not None and not self._reader.is_alive():
+                raise AssertionError(f"companion exited ({self.proc.returncode}) before "
+                                     f"{texts}: " + "\n".join(self.lines[-20:]))
+            assert loop.time() < deadline, f"no {texts} within {timeout_s:g} s: " + \
+                "\n".join(self.lines[-20:])
+            await asyncio.sleep(0.2)
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            code = self.proc.wait(60.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            code = self.proc.wait(10.0)
+        self._reader.join(10.0)
+        return code

@@ -1,0 +1,176 @@
+"""Record real ArduPilot SITL telemetry logs (ArduRover motorboat) for the accuracy study.
+
+    .venv/bin/python benchmarks/record_sitl.py [--out tests/data/sitl] [--span-s 120]
+        [--speedup 10] [--case NAME ...]
+
+Each case starts its own SITL (../shared/ardupilot-sitl), sets a sea state (SIM_WAVE_*),
+injects magnetometer errors (SIM_MAG1_*), optionally a GPS heading (NMEA HDT, EK3_SRC1_YAW 3,
+as ArduPilot's own Rover GPSForYaw autotest sets it), arms and drives a heading programme by
+RC override, and writes ``<case>.tlog``: every message of the ground-station link (SERIAL1, only
+the streams asked for: RAW_IMU, SCALED_IMU2/3, ATTITUDE, SIMSTATE — the simulator's truth —,
+GPS_RAW_INT, SYSTEM_TIME, and PARAM_VALUE of the COMPASS_*, EK3_SRC1_YAW, SIM_MAG*, SIM_WAVE*
+parameters read at the start), stamped on the simulator's UNIX clock (SYSTEM_TIME), so that
+the log reads as if recorded at 1x. ``<case>.json`` beside it says what was injected.
+
+Real SITL facts this relies on are in ../shared/ardupilot-sitl/README.md (waves act only armed;
+all three SIM_MAG1_DIA must be set; the compass changes at 10 Hz).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sitl.server import TLOG_STAMP  # noqa: E402
+from tests.helpers import ardupilot_sitl as ap  # noqa: E402
+
+STREAMS_HZ = {"RAW_IMU": 10.0, "SCALED_IMU2": 10.0, "SCALED_IMU3": 10.0, "ATTITUDE": 10.0,
+              "SIMSTATE": 10.0, "GPS_RAW_INT": 5.0, "SYSTEM_TIME": 1.0}
+LOGGED_PARAMS = ([f"COMPASS_{p}{n}_{a}" for p in ("OFS", "DIA", "ODI") for n in ("", "2", "3")
+                  for a in "XYZ"]
+                 + ["COMPASS_SCALE", "COMPASS_SCALE2", "COMPASS_SCALE3", "COMPASS_ORIENT",
+                    "COMPASS_ORIENT2", "COMPASS_ORIENT3", "COMPASS_EXTERNAL", "COMPASS_EXTERN2",
+                    "COMPASS_EXTERN3", "COMPASS_DEV_ID", "COMPASS_DEV_ID2", "COMPASS_DEV_ID3",
+                    "COMPASS_USE", "COMPASS_USE2", "COMPASS_USE3", "COMPASS_DEC",
+                    "COMPASS_OFFS_MAX", "COMPASS_MOTCT", "CUST_ROT_ENABLE", "AHRS_ORIENTATION",
+                    "AHRS_EKF_TYPE", "EK3_SRC1_YAW", "GPS1_TYPE"]
+                 + [f"SIM_MAG1_{p}_{a}" for p in ("OFS", "DIA", "ODI") for a in "XYZ"]
+                 + ["SIM_WAVE_ENABLE", "SIM_WAVE_AMP", "SIM_WAVE_LENGTH", "SIM_WAVE_DIR",
+                    "SIM_WAVE_SPEED"])
+CALM = {"SIM_WAVE_ENABLE": 0.0}
+HEAD_SEA = {**ap.WAVES, "SIM_WAVE_DIR": 0.0}  # pitching
+BEAM_SEA = {**ap.WAVES, "SIM_WAVE_DIR": 90.0}  # rolling
+BIG_SOFT_IRON = {"SIM_MAG1_OFS_X": -80.0, "SIM_MAG1_OFS_Y": 25.0, "SIM_MAG1_OFS_Z": -60.0,
+                 "SIM_MAG1_DIA_X": 0.92, "SIM_MAG1_DIA_Y": 1.08, "SIM_MAG1_DIA_Z": 0.97,
+                 "SIM_MAG1_ODI_X": -0.05, "SIM_MAG1_ODI_Y": 0.04, "SIM_MAG1_ODI_Z": 0.02}
+GPS_YAW = {"GPS1_TYPE": 5.0, "SIM_GPS1_TYPE": 5.0, "SIM_GPS1_HDG": 1.0, "GPS_AUTO_CONFIG": 0.0,
+           "EK3_SRC1_YAW": 3.0}  # NMEA with HDT: GPS_RAW_INT.yaw (Rover GPSForYaw autotest)
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    sea: dict[str, float]
+    errors: dict[str, float]
+    steer: tuple[int, ...]  # RC channel 1 per leg (1500 straight), legs of equal length
+    extra: dict[str, float] = field(default_factory=dict)  # needing a reboot (GPS type)
+
+
+CASES = (
+    Case("circles_moderate_sea", ap.WAVES, ap.injected_errors(), (1620,)),
+    Case("circles_calm", CALM, ap.injected_errors(), (1620,)),
+    Case("straight_head_sea", HEAD_SEA, ap.injected_errors(), (1500,)),
+    Case("straight_beam_sea", BEAM_SEA, ap.injected_errors(), (1500,)),
+    Case("legs_big_soft_iron", ap.WAVES, BIG_SOFT_IRON, (1500, 1700, 1500, 1300)),
+    Case("circles_gps_yaw", ap.WAVES, ap.injected_errors(), (1620,), GPS_YAW),
+)
+
+
+class Recorder:
+    """Every message of the ground station's link into a tlog, on the simulator's UNIX clock."""
+
+    def __init__(self, path: Path) -> None:
+        self.fh = open(path, "wb")  # noqa: SIM115 (closed by close())
+        self.offset_s: float | None = None  # UNIX - boot, from SYSTEM_TIME
+        self.boot_s = 0.0
+        self.count = 0
+
+    def add(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "SYSTEM_TIME" and msg.time_unix_usec:
+            self.offset_s = msg.time_unix_usec * 1e-6 - msg.time_boot_ms * 1e-3
+        t = getattr(msg, "time_boot_ms", None)
+        if t is not None:
+            self.boot_s = max(self.boot_s, t * 1e-3)
+        elif kind == "RAW_IMU":
+            self.boot_s = max(self.boot_s, msg.time_usec * 1e-6)
+        if self.offset_s is None:
+            return  # no clock yet: nothing can be placed
+        self.fh.write(TLOG_STAMP.pack(round((self.offset_s + self.boot_s) * 1e6))
+                      + bytes(msg.get_msgbuf()))
+        self.count += 1
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+async def record_case(case: Case, out: Path, span_s: float, speedup: float) -> dict:
+    with tempfile.TemporaryDirectory() as work, \
+            ap.ArduPilotSitl.start(Path(work), speedup=speedup) as sitl:
+        async with ap.Gcs(sitl) as gcs:
+            if case.extra:
+                await gcs.set_params(case.extra)
+                await gcs.link.command_long(246, 1.0, timeout_s=2.0)  # PREFLIGHT_REBOOT
+                await gcs.link.wait_connected(60.0)
+                await gcs.link.wait_heartbeat(60.0)
+                await asyncio.sleep(1.0)
+                await gcs.link.wait_vehicle(60.0)
+            await gcs.link.request_streams(STREAMS_HZ, timeout_s=2.0, retries=5)
+            await gcs.set_params({"ARMING_CHECK": 0.0, **case.sea, **case.errors})
+            await gcs.wait_gps()
+            tlog = out / f"{case.name}.tlog"
+            rec = Recorder(tlog)
+            with gcs.link.subscribe(maxsize=200000) as box:
+                async def pump() -> None:
+                    while True:
+                        rec.add(await box.get())
+                task = asyncio.create_task(pump())
+                try:
+                    while rec.offset_s is None:
+                        await asyncio.sleep(0.1)
+                    params = await gcs.read(LOGGED_PARAMS)  # into the log as PARAM_VALUE
+                    await gcs.arm()
+                    leg_s = span_s / len(case.steer)
+                    start = rec.boot_s
+                    for k, steer in enumerate(case.steer):
+                        gcs.drive(steer=steer)
+                        while rec.boot_s < start + (k + 1) * leg_s:
+                            await asyncio.sleep(0.1)
+                    gcs.stop_driving()
+                finally:
+                    task.cancel()
+                    rec.close()
+    info = {"case": case.name, "tlog": tlog.name, "span_s": span_s, "speedup": speedup,
+            "sea": case.sea, "injected": case.errors, "extra": case.extra,
+            "steer_legs": list(case.steer), "params_at_start": params,
+            "declination_deg": math.degrees(params.get("COMPASS_DEC", math.nan)),
+            "messages": rec.count, "bytes": tlog.stat().st_size,
+            "note": "truth: SIMSTATE in the log; the exact correction is COMPASS_* = SIM_MAG1_*"}
+    (out / f"{case.name}.json").write_text(json.dumps(info, indent=2) + "\n")
+    return info
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", type=Path, default=ROOT / "tests" / "data" / "sitl")
+    p.add_argument("--span-s", type=float, default=120.0, help="simulated seconds per case")
+    p.add_argument("--speedup", type=float, default=10.0)
+    p.add_argument("--case", action="append", help="only these (default: all)")
+    args = p.parse_args(argv)
+    why = ap.unavailable()
+    if why:
+        print(f"record_sitl: {why}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    for case in CASES:
+        if args.case and case.name not in args.case:
+            continue
+        t0 = time.monotonic()
+        info = asyncio.run(record_case(case, args.out, args.span_s, args.speedup))
+        print(f"{case.name}: {info['messages']} messages, {info['bytes'] / 1e6:.2f} MB, "
+              f"{time.monotonic() - t0:.0f} s wall")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
