@@ -331,6 +331,7 @@ class Gcs:
         mags: dict[int, list[tuple[float, float, float, float]]] = {1: [], 2: [], 3: []}
         last: dict[int, tuple[int, int, int]] = {}
         att: Any = None
+        paired: Any = None
         start: float | None = None
         with self.link.subscribe("SIMSTATE", "ATTITUDE", *MAG_MESSAGES, maxsize=100000) as box:
             async with asyncio.timeout(timeout_s):
@@ -342,7 +343,10 @@ class Gcs:
                         start = att.time_boot_ms * 1e-3 if start is None else start
                         if att.time_boot_ms * 1e-3 - start >= span_s:
                             break
-                    elif kind == "SIMSTATE" and att is not None:
+                    elif kind == "SIMSTATE" and att is not None and paired is not att:
+                        # sent right after its ATTITUDE (same interval, one bucket); one that
+                        # follows another SIMSTATE lost its ATTITUDE (no room on the link)
+                        paired = att
                         rows.append((att.time_boot_ms * 1e-3, m.roll, m.pitch, m.yaw, att.yaw))
                     elif kind in MAG_MESSAGES:
                         index = MAG_MESSAGES[kind]
