@@ -580,7 +580,8 @@ class MavlinkLink:
                             timeout_s: float = 8.0) -> dict[int, float]:
         """Rates (Hz of the vehicle's clock) at which ``messages`` arrive from the vehicle,
         each over ``span_s`` of its clock or what came within ``timeout_s`` (0.0: fewer than
-        two). A message repeated with the same stamp counts once."""
+        two). A message repeated with the same stamp counts once; one without a stamp
+        (SIMSTATE) is placed on the vehicle's clock by the last ATTITUDE or SYSTEM_TIME."""
         mids = [message_id(m) for m in messages]
         names = {message_name(m): m for m in mids}
         stamps: dict[str, list[float]] = {n: [] for n in names}
@@ -597,7 +598,13 @@ class MavlinkLink:
                     continue
                 t = _boot_time_s(msg)
                 ts = stamps[msg.get_type()]
-                t = loop.time() if t is None else t
+                if t is None:  # no stamp of its own (SIMSTATE): the vehicle's clock now
+                    t = self._vehicle_boot_s if self._vehicle_boot_s is not None \
+                        else loop.time()
+                    if ts and t < ts[-1] - 1.0:
+                        ts.clear()
+                    ts.append(max(t, ts[-1]) if ts else t)
+                    continue
                 if ts and t < ts[-1] - 1.0:
                     ts.clear()  # the vehicle restarted meanwhile
                 elif ts and t <= ts[-1]:
