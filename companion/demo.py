@@ -46,7 +46,7 @@ async def _demo(cfg: DemoConfig) -> tuple[dict, dict, dict, str]:
                 push_limit_deg=cfg.push_limit_deg,
                 solve_period_s=2.0, state_dir=cfg.out_dir / "state",
                 backup_dir=cfg.out_dir / "backups", max_run_s=cfg.timeout_s,
-                stop_after=(State.VERIFIED, State.ROLLED_BACK)))
+                stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED, State.REFUSED)))
         finally:
             stop_sim.set()
             await sim_task

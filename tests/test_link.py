@@ -389,7 +389,8 @@ def test_slow_consumer_drops_oldest_and_counts() -> None:
             async with MavlinkLink(f"tcp:127.0.0.1:{srv.port}", queue_size=8, **FAST) as link:
                 await link.wait_vehicle(5.0)
                 await link.request_streams({RAW_IMU: 10.0})
-                await asyncio.sleep(0.5)  # nobody reads link.messages
+                # nobody reads link.messages: wait for enough to come (an event, not a time)
+                await until(lambda: link.stats.messages_received > 80, 30.0, "80 messages")
                 assert len(link.messages) == 8
                 assert link.stats.dropped > 50
                 newest = [await link.messages.__anext__() for _ in range(8)]
