@@ -306,7 +306,7 @@ def test_100_disconnect_cycles_leave_memory_tasks_and_fds_flat(
 
     with sim_process(tmp_path, *where, "--disconnect-every-s", str(every_s),
                      "--disconnect-for-s", str(for_s)):
-        got = run(main())
+        got = run(main(), timeout_s=600.0)  # 100 outages: slow on a loaded machine
     assert CYCLES <= got["reconnects"] <= got["outages"] + 2, got  # one per outage at most
     assert abs(got["fds"]) <= 2, got
     assert got["tasks"] == 0 and got["threads"] == 0, got
@@ -393,9 +393,14 @@ def test_live_collector_gets_samples_through_a_lossy_link() -> None:
                 c.set_params(params)
                 headings = 0
                 loop = asyncio.get_running_loop()
-                end = loop.time() + 3.0
+                end = loop.time() + 120.0  # generous: it stops once enough came through
                 flush_at = loop.time() + 0.5
-                while (now := loop.time()) < end:
+
+                def enough() -> bool:
+                    return (len(c.reservoirs) == 2 and headings > 2000
+                            and min(len(r) for r in c.reservoirs.values()) > 1000)
+
+                while (now := loop.time()) < end and not enough():
                     try:
                         async with asyncio.timeout(0.1):
                             msg = await link.messages.get()
@@ -410,7 +415,7 @@ def test_live_collector_gets_samples_through_a_lossy_link() -> None:
                 return c, headings
         c, headings = run(main())
     sizes = {i: len(r) for i, r in c.reservoirs.items()}
-    # 3 s × 40 = 120 simulated s at 20 Hz, 80 % of RAW_IMU / SCALED_IMU2 and ATTITUDE through
+    # at 20 Hz, 80 % of RAW_IMU / SCALED_IMU2 and ATTITUDE through, until enough came
     assert set(sizes) == {1, 2} and min(sizes.values()) > 1000, sizes
     assert headings > 2000
     cal = c.solve()

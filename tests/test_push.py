@@ -141,11 +141,31 @@ def test_armed_vehicle_refused_nothing_written(srv: BackgroundServer, tmp_path: 
             return await push(link, CAL, backup_dir=tmp_path, timeouts=T)
     before = sim_params(srv, list(CAL))
     report = run(main())
-    assert report.status == "refused"
+    assert report.status == "refused" and report.refused_because == "armed"
     assert "armed" in " ".join(report.messages)
     assert param_sets(srv.sim) == [] and sim_params(srv, list(CAL)) == before
     assert list(tmp_path.glob("backup-*")) == [] and report.backup_path is None
     assert {c.status for c in report.params} == {"not_written"}
+
+
+def test_dry_run_works_while_armed_and_writes_nothing(srv: BackgroundServer,
+                                                     tmp_path: Path) -> None:
+    """A dry run writes nothing, so the vehicle's arming does not stop it."""
+    async def main() -> PushReport:
+        async with MavlinkLink(url(srv), **FAST) as link:
+            await link.wait_vehicle(5.0)
+            result = await link.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            assert result == mavlink.MAV_RESULT_ACCEPTED
+            await link.wait_heartbeat(30.0)
+            assert link.armed
+            return await push(link, CAL, backup_dir=tmp_path, dry_run=True, timeouts=T)
+    before = sim_params(srv, list(CAL))
+    report = run(main())
+    assert report.status == "dry_run" and report.refused_because == ""
+    assert {c.status for c in report.params} <= {"differs", "same"}
+    assert any(c.status == "differs" for c in report.params)
+    assert param_sets(srv.sim) == [] and sim_params(srv, list(CAL)) == before
+    assert list(tmp_path.iterdir()) == []  # not even a file
 
 
 def test_armed_during_push_rolls_back(tmp_path: Path) -> None:

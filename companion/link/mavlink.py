@@ -21,7 +21,8 @@ What the link does in the background (one ``asyncio.TaskGroup``, cancelled on ex
   component 1 of the same system wins over another component), and its armed state from
   ``base_mode & MAV_MODE_FLAG_SAFETY_ARMED``;
 - declares the connection lost on TCP EOF / reset, or when the vehicle has been silent for
-  ``vehicle_timeout_s`` on UDP and serial (they have no end of their own), and reconnects with
+  ``vehicle_timeout_s`` on UDP and serial (they have no end of their own) — on TCP for
+  ``max(vehicle_timeout_s, TCP_SILENCE_S)`` (a half-open connection) — and reconnects with
   exponential back-off. The link object, its subscriptions and the vehicle identity survive;
 - after a reconnect, or a vehicle reboot seen on a link that stayed up (its boot clock went
   back), asks again for every stream :meth:`MavlinkLink.request_streams` was given — ArduPilot
@@ -107,6 +108,7 @@ STREAM_OF_MESSAGE: dict[int, int] = {
 
 # the vehicle's boot clock going back by more than this on a link that stayed up: a reboot
 REBOOT_STEP_S = 2.0
+TCP_SILENCE_S = 10.0  # at least: a TCP connection with no heartbeat for this long is lost
 YIELD_EVERY = 32  # ``async for`` over a Subscription gives the loop back this often
 _CLOCK_MESSAGES = frozenset(("SYSTEM_TIME", "ATTITUDE"))
 
@@ -705,6 +707,10 @@ class MavlinkLink:
     async def _pump(self, transport: Transport) -> str:
         """Read and dispatch until the connection is lost; returns why."""
         check_s = min(0.5, self.vehicle_timeout_s / 4)
+        # TCP says when it ends, but not when it is half open (a cut network, a peer that
+        # accepted and froze): a TCP vehicle silent for this long is lost too
+        tcp_silence_s = max(self.vehicle_timeout_s, TCP_SILENCE_S)
+        since = time.monotonic()
         while True:
             try:
                 async with asyncio.timeout(check_s):
@@ -715,9 +721,11 @@ class MavlinkLink:
                 return str(exc)
             if data:
                 self._feed(data)
-            if (not self.endpoint.is_stream and self._heard_on_connection
-                    and self.heartbeat_age_s > self.vehicle_timeout_s):
-                return f"no heartbeat from the vehicle for {self.vehicle_timeout_s:g} s"
+            if not self.endpoint.is_stream:
+                if self._heard_on_connection and self.heartbeat_age_s > self.vehicle_timeout_s:
+                    return f"no heartbeat from the vehicle for {self.vehicle_timeout_s:g} s"
+            elif min(self.heartbeat_age_s, time.monotonic() - since) > tcp_silence_s:
+                return f"no heartbeat on this TCP connection for {tcp_silence_s:g} s"
 
     def _feed(self, data: bytes) -> None:
         self._counts["bytes_received"] += len(data)
