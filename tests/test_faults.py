@@ -321,10 +321,14 @@ def test_periodic_disconnects_from_the_settings() -> None:
     with BackgroundServer(sim, listen="tcp:127.0.0.1:0", speedup=SPEEDUP, faults=faults) as srv:
         async def main() -> int:
             async with MavlinkLink(f"tcp:127.0.0.1:{srv.port}", **FAST) as link:
-                await asyncio.sleep(1.35)  # outages at 0.3, 0.6, 0.9, 1.2 s of the server
+                loop = asyncio.get_running_loop()
+                t0 = loop.time()
+                # outages every 0.3 s of the server: wait for four (an event, not 1.35 s)
+                await until(lambda: link.stats.reconnects >= 4, 60.0, "four reconnects")
                 await link.wait_heartbeat(HEARTBEAT_WAIT_S)
-                return link.stats.reconnects
-        assert run(main()) == 4
+                return link.stats.reconnects, (loop.time() - t0) / 0.3
+        reconnects, outages = run(main())
+        assert 4 <= reconnects <= outages + 1, (reconnects, outages)  # one per outage
 
 
 class CountingSimulator(Simulator):
@@ -350,7 +354,7 @@ def test_lossy_link_parses_and_counts_what_the_simulator_did() -> None:
                 how = await link.request_streams({"RAW_IMU": 20.0, "ATTITUDE": 20.0},
                                                  timeout_s=0.2, retries=5)
                 assert set(how.values()) <= {"interval", "stream"}
-                await asyncio.sleep(1.5)
+                await until(lambda: link.stats.messages_received > 3000, 120.0, "3000 messages")
                 assert srv.server is not None and srv.server.faults is not None
                 server, lf = srv.server, srv.server.faults
                 srv.call(lambda: server.disconnect(30.0))  # the flow stops; then compare

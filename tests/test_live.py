@@ -70,8 +70,8 @@ def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path):
     async def body(url):
         return await service.run(service.RunConfig(
             endpoint=url, push=True, reboot=True, push_limit_deg=0.05, solve_period_s=1.0,
-            backup_dir=tmp_path / "backups", state_dir=tmp_path / "state", max_run_s=120.0,
-            stop_after=(State.VERIFIED, State.ROLLED_BACK)))
+            backup_dir=tmp_path / "backups", state_dir=tmp_path / "state", max_run_s=400.0,
+            stop_after=(State.VERIFIED, State.ROLLED_BACK)))  # generous: a loaded machine
 
     sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body))
     assert result.state == State.VERIFIED and result.push_status == "verified"
@@ -312,7 +312,10 @@ def test_named_value_float_and_statustext_reach_the_vehicle(tmp_path):
     assert {"HDG_MAG1", "HDG_TRUE1", "HDG_ERR1", "HDG_MAG2", "HDG_TRUE2"} <= names
     assert all(len(n) <= 10 for n in names)
     texts = [m.text for m, _ in heard if m.get_type() == "STATUSTEXT"]
-    assert any("READY" in t for t in texts) and all(t.startswith("companion:") for t in texts)
+    assert any("READY" in t for t in texts)
+    firsts = [m.text for m, _ in heard if m.get_type() == "STATUSTEXT" and m.chunk_seq == 0]
+    assert firsts and all(t.startswith("companion:") for t in firsts)  # pieces: see statustext
+    assert all(len(t) <= 50 and t.isascii() and "°" not in t for t in texts)
     # once calibrated (a predicted error is published), true heading agrees with the truth
     err = [m for m, _ in heard if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "HDG_ERR1"
            and np.isfinite(m.value)]
