@@ -326,12 +326,15 @@ class Gcs:
             await asyncio.sleep(0.1)
 
     async def record(self, span_s: float, timeout_s: float = 300.0) -> Truth:
-        """SIMSTATE, ATTITUDE and the compasses over ``span_s`` of the simulator's clock."""
-        rows: list[tuple[float, float, float, float, float]] = []
+        """SIMSTATE, ATTITUDE and the compasses over ``span_s`` of the simulator's clock.
+
+        SIMSTATE has no stamp: each takes that of the ATTITUDE sent beside it — the one just
+        before it in the stream, or the one just after: whichever order gives the nearer roll
+        and pitch over the whole recording (100 ms of waves move them by about a degree)."""
+        atts: list[tuple[float, float, float, float]] = []  # t, roll, pitch, yaw
+        sims: list[tuple[int, float, float, float]] = []  # index of the next ATTITUDE, r, p, y
         mags: dict[int, list[tuple[float, float, float, float]]] = {1: [], 2: [], 3: []}
         last: dict[int, tuple[int, int, int]] = {}
-        att: Any = None
-        paired: Any = None
         start: float | None = None
         with self.link.subscribe("SIMSTATE", "ATTITUDE", *MAG_MESSAGES, maxsize=100000) as box:
             async with asyncio.timeout(timeout_s):
@@ -339,15 +342,13 @@ class Gcs:
                     m = await box.get()
                     kind = m.get_type()
                     if kind == "ATTITUDE":
-                        att = m
-                        start = att.time_boot_ms * 1e-3 if start is None else start
-                        if att.time_boot_ms * 1e-3 - start >= span_s:
+                        t = m.time_boot_ms * 1e-3
+                        start = t if start is None else start
+                        if t - start >= span_s:
                             break
-                    elif kind == "SIMSTATE" and att is not None and paired is not att:
-                        # sent right after its ATTITUDE (same interval, one bucket); one that
-                        # follows another SIMSTATE lost its ATTITUDE (no room on the link)
-                        paired = att
-                        rows.append((att.time_boot_ms * 1e-3, m.roll, m.pitch, m.yaw, att.yaw))
+                        atts.append((t, m.roll, m.pitch, m.yaw))
+                    elif kind == "SIMSTATE":
+                        sims.append((len(atts), m.roll, m.pitch, m.yaw))
                     elif kind in MAG_MESSAGES:
                         index = MAG_MESSAGES[kind]
                         v = (m.xmag, m.ymag, m.zmag)
@@ -356,8 +357,22 @@ class Gcs:
                             t = (m.time_usec * 1e-6 if kind == "RAW_IMU"
                                  else m.time_boot_ms * 1e-3)
                             mags[index].append((t, *map(float, v)))
-        a = np.array(rows)
-        return Truth(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4],
+        def pairs(offset: int) -> list[tuple[float, float, float, float, float]]:
+            return [(atts[k][0], r, p, y, atts[k][3]) for nxt, r, p, y in sims
+                    if 0 <= (k := nxt + offset) < len(atts)]
+
+        def misfit(rows: list[tuple[float, float, float, float, float]]) -> float:
+            by_t = {a[0]: a for a in atts}
+            return float(np.median([abs(by_t[t][1] - r) + abs(by_t[t][2] - p)
+                                    for t, r, p, _, _ in rows]))
+
+        # one order for the whole recording (per SIMSTATE the EKF's own error would decide)
+        rows = min((pairs(-1), pairs(0)), key=misfit)
+        rows.sort()
+        arr = np.array(rows)
+        _, first = np.unique(arr[:, 0], return_index=True)  # one SIMSTATE per stamp
+        arr = arr[first]
+        return Truth(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4],
                      {i: (np.array([r[0] for r in v]), np.array([r[1:] for r in v]))
                       for i, v in mags.items() if len(v) > 10})
 
