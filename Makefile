@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench clean real-logs
+.PHONY: demo test test-tools bench clean real-logs
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,8 +14,24 @@ $(BIN)/.installed: pyproject.toml
 demo: $(BIN)/.installed
 	$(BIN)/companion demo
 
-test: $(BIN)/.installed
-	$(BIN)/python -m pytest -q
+test: $(BIN)/.installed test-tools
+	PATH="$$PATH:/usr/sbin" $(BIN)/python -m pytest -q
+
+# What the tests run for real besides Python: mosquitto (the MQTT tests' broker), Debian's
+# chromium and its driver (the browser tests; nothing is fetched at test time). Installed with
+# apt-get when we are root and they are missing; otherwise one line says what to install.
+TEST_TOOLS_MISSING = $$( { command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ] || echo mosquitto; } ; \
+	  [ -x /usr/bin/chromium ] || echo chromium; [ -x /usr/bin/chromedriver ] || echo chromium-driver )
+test-tools:
+	@missing="$(TEST_TOOLS_MISSING)"; missing=$$(echo $$missing); \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "make test: installing $$missing (what the tests run for real)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	  else \
+	    echo "make test: missing $$missing: install it (sudo apt-get install $$missing)" >&2; exit 1; \
+	  fi; \
+	fi
 
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/run.py

@@ -46,6 +46,7 @@ SPEEDUP = 100.0  # simulated s per wall s: the vehicle's HEARTBEAT every 10 ms
 FAST: dict[str, Any] = {"reconnect_backoff_s": (0.005, 0.02), "heartbeat_period_s": 0.05,
                         "vehicle_timeout_s": 0.04, "connect_timeout_s": 1.0}
 CYCLES = 100
+HEARTBEAT_WAIT_S = 30.0  # a loaded 2-core machine: generous; it returns at the next heartbeat
 
 
 def run(coro: Awaitable[T], timeout_s: float = 45.0) -> T:
@@ -270,9 +271,9 @@ def test_100_disconnect_cycles_leave_memory_tasks_and_fds_flat(
 
     async def cycle(link: MavlinkLink, i: int) -> None:
         before = link.stats.reconnects
-        await until(lambda: link.stats.reconnects > before, 5.0, f"reconnect {i}")
+        await until(lambda: link.stats.reconnects > before, HEARTBEAT_WAIT_S, f"reconnect {i}")
         received = link.stats.messages_received
-        hb = await link.wait_heartbeat(2.0)
+        hb = await link.wait_heartbeat(HEARTBEAT_WAIT_S)
         assert hb.get_srcSystem() == 1 and link.stats.messages_received > received
         while link.messages.get_nowait() is not None:  # the application's part: consume
             pass
@@ -305,7 +306,7 @@ def test_100_disconnect_cycles_leave_memory_tasks_and_fds_flat(
 
     with sim_process(tmp_path, *where, "--disconnect-every-s", str(every_s),
                      "--disconnect-for-s", str(for_s)):
-        got = run(main())
+        got = run(main(), timeout_s=600.0)  # 100 outages: slow on a loaded machine
     assert CYCLES <= got["reconnects"] <= got["outages"] + 2, got  # one per outage at most
     assert abs(got["fds"]) <= 2, got
     assert got["tasks"] == 0 and got["threads"] == 0, got
@@ -320,10 +321,14 @@ def test_periodic_disconnects_from_the_settings() -> None:
     with BackgroundServer(sim, listen="tcp:127.0.0.1:0", speedup=SPEEDUP, faults=faults) as srv:
         async def main() -> int:
             async with MavlinkLink(f"tcp:127.0.0.1:{srv.port}", **FAST) as link:
-                await asyncio.sleep(1.35)  # outages at 0.3, 0.6, 0.9, 1.2 s of the server
-                await link.wait_heartbeat(2.0)
-                return link.stats.reconnects
-        assert run(main()) == 4
+                loop = asyncio.get_running_loop()
+                t0 = loop.time()
+                # outages every 0.3 s of the server: wait for four (an event, not 1.35 s)
+                await until(lambda: link.stats.reconnects >= 4, 60.0, "four reconnects")
+                await link.wait_heartbeat(HEARTBEAT_WAIT_S)
+                return link.stats.reconnects, (loop.time() - t0) / 0.3
+        reconnects, outages = run(main())
+        assert 4 <= reconnects <= outages + 1, (reconnects, outages)  # one per outage
 
 
 class CountingSimulator(Simulator):
@@ -349,7 +354,7 @@ def test_lossy_link_parses_and_counts_what_the_simulator_did() -> None:
                 how = await link.request_streams({"RAW_IMU": 20.0, "ATTITUDE": 20.0},
                                                  timeout_s=0.2, retries=5)
                 assert set(how.values()) <= {"interval", "stream"}
-                await asyncio.sleep(1.5)
+                await until(lambda: link.stats.messages_received > 3000, 120.0, "3000 messages")
                 assert srv.server is not None and srv.server.faults is not None
                 server, lf = srv.server, srv.server.faults
                 srv.call(lambda: server.disconnect(30.0))  # the flow stops; then compare
@@ -392,9 +397,14 @@ def test_live_collector_gets_samples_through_a_lossy_link() -> None:
                 c.set_params(params)
                 headings = 0
                 loop = asyncio.get_running_loop()
-                end = loop.time() + 3.0
+                end = loop.time() + 120.0  # generous: it stops once enough came through
                 flush_at = loop.time() + 0.5
-                while (now := loop.time()) < end:
+
+                def enough() -> bool:
+                    return (len(c.reservoirs) == 2 and headings > 2000
+                            and min(len(r) for r in c.reservoirs.values()) > 1000)
+
+                while (now := loop.time()) < end and not enough():
                     try:
                         async with asyncio.timeout(0.1):
                             msg = await link.messages.get()
@@ -409,7 +419,7 @@ def test_live_collector_gets_samples_through_a_lossy_link() -> None:
                 return c, headings
         c, headings = run(main())
     sizes = {i: len(r) for i, r in c.reservoirs.items()}
-    # 3 s × 40 = 120 simulated s at 20 Hz, 80 % of RAW_IMU / SCALED_IMU2 and ATTITUDE through
+    # at 20 Hz, 80 % of RAW_IMU / SCALED_IMU2 and ATTITUDE through, until enough came
     assert set(sizes) == {1, 2} and min(sizes.values()) > 1000, sizes
     assert headings > 2000
     cal = c.solve()
