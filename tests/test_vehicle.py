@@ -83,6 +83,13 @@ def test_decide_keeps_what_is_not_better_beyond_the_fit():
 
 # --- scenarios against truth ------------------------------------------------------------------
 
+# What a perfect reference is stated as, where the log's reference has no error and the test
+# needs the local field's anomaly taken (the honest default reference errors hide it).
+PERFECT_REFERENCE = Settings(vertical_error_deg=0.001, reference_correlation_s=0.0,
+                             vertical_drift_deg=0.0, vertical_bias_deg=0.0,
+                             reference_heading_error_deg=0.001)
+
+
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
     cache: dict[str, tuple[dict, Path]] = {}
@@ -148,8 +155,6 @@ def test_vehicle_heading_holds_its_prediction(logs, scenario, force_external):
     check_vehicle_prediction(*logs(scenario), force_external)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14.2: the fit's σ does not yet count the "
-                   "reference's errors (bias, wander), which the vehicle inherits")
 def test_vehicle_heading_holds_its_prediction_under_an_ekf_like_reference(logs):
     check_vehicle_prediction(*logs("three_compass_rotated", perfect=False), True)
 
@@ -227,8 +232,9 @@ def test_an_exact_compass_is_kept(logs, tmp_path):
     assert any(k.startswith("COMPASS_OFS_") for k in written)  # the others are changed
     pushed = load_push_params(out / "calibration.json")
     assert not any("2" in k.split("_")[1] for k in pushed if k.startswith("COMPASS_"))
-    # and what the vehicle keeps is as good as predicted
-    assert c2["vehicle_predicted_heading_error_deg"] < 0.1
+    # and what the vehicle keeps is as good as predicted (0.21° with the default reference
+    # errors stated, σB 0.25°, though this log's reference has none)
+    assert c2["vehicle_predicted_heading_error_deg"] < 0.3
     cal = calibrate(read_log(tlog), Settings(force_external=True))
     wanted, left = push_selection(cal.compasses, 0.5)
     assert any(w.startswith("compass 2: keeps") for w in left)
@@ -298,7 +304,7 @@ def test_write_declination_makes_the_vehicle_true(logs):
     chart_decl_deg = truth["earth_field"]["declination_deg"]
     results = {}
     for write in (False, True):
-        cal = calibrate(log, Settings(write_declination=write))
+        cal = calibrate(log, dataclasses.replace(PERFECT_REFERENCE, write_declination=write))
         params = {**truth["params"], **report.all_params(cal)}
         if write:
             assert params["COMPASS_AUTODEC"] == 0.0
