@@ -12,8 +12,9 @@ What the link does in the background (one ``asyncio.TaskGroup``, cancelled on ex
 
 - sends our HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID) every
   ``heartbeat_period_s`` — ArduPilot only routes to and streams for peers it has heard;
-- feeds received bytes to pymavlink's parser (``robust_parsing``: CRC errors and garbage become
-  BAD_DATA, counted in :attr:`MavlinkLink.stats`, never raised);
+- cuts received bytes into frames (:mod:`companion.link.framing`: RAW_IMU, SCALED_IMU2/3 and
+  ATTITUDE decoded by a fast path, every other frame by pymavlink's parser, ``robust_parsing``);
+  CRC errors and garbage are counted in :attr:`MavlinkLink.stats`, never raised;
 - with ``signing_key`` (MAVLink 2 signing, :mod:`companion.link.signing`): signs everything it
   sends and drops every frame that is unsigned, wrongly signed or replayed — counted
   (``unsigned_rejected``, ``bad_signature``), never delivered; parsing goes on after them;
@@ -52,6 +53,7 @@ from companion.link.endpoint import (
     parse_endpoint,
 )
 from companion.link.errors import LinkError, LinkTimeout
+from companion.link.framing import Framer
 from companion.link.signing import SigningParser, frame_is_signed, new_signing, raise_timestamp
 
 __all__ = ["AUTOPILOT_COMPONENT", "STREAM_OF_MESSAGE", "LinkStats", "MavlinkLink", "Message",
@@ -220,6 +222,7 @@ class MavlinkLink:
         if self._signing is not None:
             self.mav.signing = self._signing
         self._warned_signing: set[str] = set()
+        self._counts = collections.Counter[str]()
         self._parser = self._new_parser()
         self._transport: Transport | None = None
         self._task_group: asyncio.TaskGroup | None = None
@@ -236,11 +239,16 @@ class MavlinkLink:
         self._heartbeat_event = asyncio.Event()
         self._heard_on_connection = False
         self._last_seq: dict[tuple[int, int], int] = {}
-        self._counts = collections.Counter[str]()
         self._by_type = collections.Counter[str]()  # messages received per type (stream rates)
 
     def _new_parser(self) -> Any:
-        return SigningParser(self._signing)
+        parser = SigningParser(self._signing)
+        check = None if self._signing is None else (
+            lambda frame, system, component: parser.check_signature(bytearray(frame), system,
+                                                                    component))
+        self._framer = Framer(parser.parse_buffer, self._counts, check,
+                              signing_required=self._signing is not None)
+        return parser
 
     # --- lifetime ----------------------------------------------------------------------------
 
@@ -546,7 +554,7 @@ class MavlinkLink:
     def _feed(self, data: bytes) -> None:
         self._counts["bytes_received"] += len(data)
         try:
-            msgs = self._parser.parse_buffer(data)
+            msgs = self._framer.feed(data)
         except Exception as exc:  # noqa: BLE001 (bytes off a radio must never stop the link)
             log.debug("parser: %s", exc)
             self._counts["bad_data"] += 1

@@ -1,0 +1,177 @@
+"""MAVLink framing for the live link, with a fast decoder for the few messages read at rate.
+
+pymavlink's parser costs some 13 µs per message in Python (byte-wise framing, then one object
+per field); the live loop receives RAW_IMU, SCALED_IMU2/3 and ATTITUDE at up to 400 Hz each.
+:class:`Framer` cuts the byte stream into frames itself (``bytes.find`` for the markers, the
+length from the header), checks every frame's CRC (CRC-16/MCRF4XX over the bytes after the
+marker up to the end of the payload, then the message's CRC_EXTRA: mavlink.io serialization),
+and decodes the messages of :data:`FAST` with one ``struct.unpack_from`` into a
+:class:`FastMessage` — a named tuple with pymavlink's field names and accessors
+(``get_type``, ``get_srcSystem``, ...). Every other frame, and every signed frame whose
+signature does not check, is handed whole to pymavlink's parser, so what it decodes and how it
+rejects (BAD_DATA, ``Invalid signature``) are unchanged. The framing follows pymavlink's
+robust parsing: a frame whose CRC fails (counted ``crc_errors``) or whose flags are unknown
+(``bad_data``) is skipped one byte at a time, garbage before a marker is one ``bad_data``, and
+an incomplete frame waits for the next bytes.
+
+Frame layouts (the 8-byte tlog stamp aside, as :mod:`companion.sources.fasttlog` reads them):
+MAVLink 1 ``FE len seq sys comp msgid payload crc[2]``; MAVLink 2 ``FD len incompat compat seq
+sys comp msgid[3] payload crc[2] [signature 13]``, its payload cut of trailing zeros on the
+wire (zero-padded back to the message's length here).
+"""
+
+from __future__ import annotations
+
+import collections
+import struct
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from companion.sources.fasttlog import (CRC_EXTRA, HEADER_V1, HEADER_V2, IFLAG_SIGNED,
+                                        MARKER_V1, MARKER_V2, SIGNATURE_LEN, mavlink)
+
+try:  # pymavlink's own fast CRC (its dependency); the pure-Python one otherwise
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+
+    def crc16(data: bytes) -> int:
+        return int(_mcrf4xx(data, 0xFFFF))
+except ImportError:  # pragma: no cover - fastcrc comes with pymavlink
+    def crc16(data: bytes) -> int:
+        return int(mavlink.x25crc(data).crc)
+
+FAST = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE")
+_CRC_EXTRA = [int(x) for x in CRC_EXTRA]  # per msgid, -1: not in the dialect
+_MARKERS = (MARKER_V1, MARKER_V2)
+
+
+class _Fast:
+    """pymavlink's accessors for a decoded :class:`FastMessage` (the fields are tuple items)."""
+
+    __slots__ = ()
+    _type: str
+    _id: int
+    _header: tuple[int, int, int]  # seq, system, component (set per instance)
+    _msgbuf: bytes
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
+        return self._id
+
+    def get_seq(self) -> int:
+        return self._header[0]
+
+    def get_srcSystem(self) -> int:  # noqa: N802
+        return self._header[1]
+
+    def get_srcComponent(self) -> int:  # noqa: N802
+        return self._header[2]
+
+    def get_msgbuf(self) -> bytes:
+        return self._msgbuf
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mavpackettype": self._type, **self._asdict()}  # type: ignore[attr-defined]
+
+
+def _message_class(name: str) -> tuple[type, struct.Struct]:
+    cls = next(c for c in mavlink.mavlink_map.values() if c.msgname == name)
+    base = NamedTuple(name, [(f, Any) for f in cls.ordered_fieldnames])  # type: ignore[misc]
+    fast = type(f"Fast_{name}", (_Fast, base), {"_type": name, "_id": int(cls.id)})
+    return fast, cls.unpacker
+
+
+FastMessage = _Fast  # the type of what the fast path decodes
+_DECODERS: dict[int, tuple[type, struct.Struct]] = {}
+for _name in FAST:
+    _cls, _unpacker = _message_class(_name)
+    _DECODERS[int(_cls._id)] = (_cls, _unpacker)
+
+
+class Framer:
+    """Bytes in, messages out (see the module doc). ``slow`` parses one whole frame the way
+    pymavlink does (the link's parser); ``check_signature(frame, system, component)`` verifies
+    a signed frame (None: signing off, signed frames go to ``slow``); ``counts`` receives
+    ``crc_errors`` and ``bad_data``."""
+
+    def __init__(self, slow: Callable[[bytes], list[Any] | None],
+                 counts: collections.Counter[str],
+                 check_signature: Callable[[bytes, int, int], bool] | None = None,
+                 signing_required: bool = False) -> None:
+        self._slow = slow
+        self._counts = counts
+        self._check_signature = check_signature
+        self._signing_required = signing_required
+        self._buf = b""
+
+    def feed(self, data: bytes) -> list[Any]:
+        buf = self._buf + data if self._buf else bytes(data)
+        out: list[Any] = []
+        n, i = len(buf), 0
+        find, crc_extra, decoders = buf.find, _CRC_EXTRA, _DECODERS
+        while i < n:
+            b = buf[i]
+            if b != MARKER_V2 and b != MARKER_V1:
+                j2, j1 = find(b"\xfd", i), find(b"\xfe", i)
+                j = min(j for j in (j2, j1, n) if j >= 0)
+                self._counts["bad_data"] += 1  # pymavlink: one BAD_DATA for the run
+                i = j
+                continue
+            v2 = b == MARKER_V2
+            header = HEADER_V2 if v2 else HEADER_V1
+            if i + header > n:
+                break
+            length = buf[i + 1]
+            if v2:
+                flags = buf[i + 2]
+                if flags & ~IFLAG_SIGNED:
+                    self._counts["bad_data"] += 1
+                    i += 1
+                    continue
+                msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+                end = i + header + length + 2 + (SIGNATURE_LEN if flags & IFLAG_SIGNED else 0)
+            else:
+                flags, msgid = 0, buf[i + 5]
+                end = i + header + length + 2
+            if end > n:
+                break
+            extra = crc_extra[msgid] if msgid < len(crc_extra) else -1
+            if extra < 0:  # not in the dialect: pymavlink says what it is (UNKNOWN_...)
+                out += self._slow(buf[i:end]) or ()
+                i = end
+                continue
+            body_end = i + header + length
+            crc = buf[body_end] | buf[body_end + 1] << 8
+            if crc16(buf[i + 1:body_end] + bytes((extra,))) != crc:
+                self._counts["crc_errors"] += 1
+                i += 1  # resynchronise on the next marker, as pymavlink does
+                continue
+            frame = buf[i:end]
+            decoder = decoders.get(msgid)
+            fast = decoder is not None
+            if flags & IFLAG_SIGNED:
+                fast = fast and self._check_signature is not None and self._check_signature(
+                    frame, buf[i + 5], buf[i + 6])
+            elif self._signing_required:
+                fast = False  # pymavlink refuses it (Invalid signature), counted there
+            if not fast:
+                out += self._slow(frame) or ()
+                i = end
+                continue
+            cls, unpacker = decoder
+            payload = buf[i + header:body_end]
+            if length < unpacker.size:
+                payload += bytes(unpacker.size - length)
+            elif length > unpacker.size:
+                payload = payload[:unpacker.size]
+            msg = cls._make(unpacker.unpack(payload))
+            if v2:
+                msg._header = (buf[i + 4], buf[i + 5], buf[i + 6])
+            else:
+                msg._header = (buf[i + 2], buf[i + 3], buf[i + 4])
+            msg._msgbuf = frame
+            out.append(msg)
+            i = end
+        self._buf = buf[i:]
+        return out
