@@ -7,11 +7,16 @@ A state machine (ArduPilot's CompassCalibrator is the model), changed only by
          ^           |         |          `---> ROLLED_BACK
          `-----------'         `--(more data)--> SOLVING
 
-Messages are buffered for a few seconds, then aligned by the replay pipeline's own
-:func:`companion.samples.align` (attitude interpolation, undoing the vehicle's *current*
-parameters, WMM), and kept in a bounded, well-spread :class:`SampleReservoir` per compass:
-memory is O(1) in time at sea. :meth:`Collector.solve` runs :func:`calibrate_samples`, the same
-code path as ``companion replay``. No sockets, clocks or files here: time comes in messages.
+Per message (:meth:`Collector.take`) only its row is kept and the latest attitude and field
+noted; :meth:`Collector.heading` compensates the latest sample when an output wants one
+(scalar arithmetic on a cached affine map). The rows are aligned in batches
+(:meth:`Collector.flush`, or :meth:`~Collector.flush_job` in a worker thread: up to
+``FLUSH_PERIOD_S`` of the vehicle's time, a flush's cost being mostly fixed) by the replay
+pipeline's own :func:`companion.samples.align` (attitude interpolation, undoing the vehicle's
+*current* parameters, WMM), and kept in a bounded, well-spread :class:`SampleReservoir` per
+compass: memory is O(1) in time at sea (the rows left between flushes are bounded too).
+:meth:`Collector.solve` runs :func:`calibrate_samples`, the same code path as ``companion
+replay``. No sockets, clocks or files here: time comes in messages.
 """
 
 from __future__ import annotations
@@ -34,6 +39,11 @@ from companion.sources.tlog import MAG_MESSAGES, _Collector as MessageRows
 
 ALIGN_MARGIN_S = 0.5  # mag samples this close to the newest attitude wait for the next flush
 CONTEXT_S = 2.0  # attitude kept across flushes for interpolation
+FLUSH_PERIOD_S = 30.0  # of the vehicle's time: rows aligned in batches this long (a flush has a
+# fixed cost of some 20 ms, whatever its length: benchmarks/live.py)
+MAG_WAIT_S = 10.0  # magnetometer rows with no attitude to align against are dropped after this
+MAX_BUFFER_S = 120.0  # without auto_flush: flushed here all the same when none came this long
+OFFSET_ROWS = 512  # clock-offset rows kept (their median places the boot clock in UNIX time)
 MIN_SAMPLES = 200
 WANTED = {*MAG_MESSAGES, "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "SYSTEM_TIME"}
 
@@ -97,13 +107,49 @@ def message_time_s(msg: Any) -> float | None:
     return None
 
 
-def _keep_from(pending: list[Any], t_s: float) -> list[Any]:
-    """The buffered messages still needed after a flush: those stamped ``t_s`` or later, and
-    the unstamped ones (GPS_RAW_INT is on the UNIX clock, not the boot clock) that arrived
-    after the first of those — not every GPS fix since the start, flush after flush."""
-    times = [message_time_s(m) for m in pending]
-    first = next((i for i, t in enumerate(times) if t is not None and t >= t_s), len(pending))
-    return [m for m, t in zip(pending[first:], times[first:]) if t is None or t >= t_s]
+@dataclass(frozen=True)
+class _HeadingMap:
+    """``body = matrix @ field + offset`` for one compass (see :meth:`Collector._heading_map`)."""
+
+    matrix: tuple[tuple[float, float, float], ...]
+    offset: tuple[float, float, float]
+    dequantise: bool
+    predicted_deg: float
+    declination_anomaly_deg: float
+    declination_sigma_deg: float
+    calibrated: bool
+    vehicle_error_deg: float  # the vehicle's own heading after a push (Heading's)
+
+
+@dataclass(frozen=True)
+class _Flushed:
+    """What a flush job leaves: the rows still needed, the cut per compass, how many added."""
+
+    kept: MessageRows
+    last_cut: dict[int, float]
+    epoch: int  # the vehicle's boot (as the collector counts them) the rows came from
+    added: int
+
+
+def _since(rows: list[Any], t_s: float) -> list[Any]:
+    """Rows (time first) stamped ``t_s`` or later."""
+    return [r for r in rows if r[0] >= t_s]
+
+
+def _trim(r: MessageRows, context_s: float, mag_s: float) -> None:
+    """Drop the rows no later flush needs: magnetometer rows up to ``mag_s`` (aligned, or too
+    old to be), attitude and position before ``context_s`` (the newest position kept, for a
+    fix that stands still), all but a tail of the clock offsets."""
+    r.mag = {name: [row for row in v if row[0] > mag_s] for name, v in r.mag.items()}
+    r.attitude = _since(r.attitude, context_s)
+    for name in ("gps", "global_position"):
+        v = getattr(r, name)
+        setattr(r, name, _since(v, context_s) or v[-1:])
+    for name in ("system_time", "gps_unix", "record_time"):
+        v = getattr(r, name)
+        if len(v) > OFFSET_ROWS:
+            setattr(r, name, v[-OFFSET_ROWS:])
+    r.params = []
 
 
 class Collector:
@@ -122,7 +168,13 @@ class Collector:
         self.calibration: Calibration | None = None
         self.solves = 0
         self.rejected = 0
-        self._pending: list[Any] = []
+        self._rows = MessageRows(source)  # what waits for alignment, as rows (bounded)
+        self._latest: dict[int, tuple[float, float, float, float]] = {}  # compass -> t, x, y, z
+        self._affine: dict[int, _HeadingMap] = {}  # compass -> published field to body, cached
+        self._flushed_s = -math.inf  # boot time of the last flush
+        self._first_s = -math.inf  # boot time of the first message (of this boot)
+        self._epoch = 0  # reboots and parameter sets: a flush job from before puts nothing back
+        self.auto_flush = True  # take() flushes every FLUSH_PERIOD_S (the service does it aside)
         self._last_cut = {i: -math.inf for i in MAG_MESSAGES.values()}
         self._attitude: tuple[float, ...] | None = None  # roll, pitch, their rates, t
         self._declination_deg = math.nan
@@ -147,7 +199,10 @@ class Collector:
         """
         self.params = dict(params)
         self._corrections.clear()
-        self._pending = [m for m in self._pending if m.get_type() not in MAG_MESSAGES]
+        self._affine.clear()
+        self._rows.mag = {m: [] for m in MAG_MESSAGES}
+        self._epoch += 1  # a flush job in flight puts back no field of the old parameters
+        self._latest.clear()
         # a compass whose correction is only partly known cannot be undone: left alone
         self.unusable = {i: lost for i in MAG_MESSAGES.values()
                          if (lost := quality.missing_compass_params(i, self.params))}
@@ -162,50 +217,122 @@ class Collector:
     # --- input ---------------------------------------------------------------------------
     def add(self, msg: Any) -> list[Heading]:
         """Take one message from the vehicle; return the compensated headings it yields."""
+        index = self.take(msg)
+        h = self.heading(index) if index else None
+        return [h] if h is not None else []
+
+    def take(self, msg: Any) -> int:
+        """Take one message (only what must be done per message: its row kept for the next
+        flush, the latest attitude and field noted); return the compass number when it was a
+        magnetometer sample, else 0. Flushes every ``FLUSH_PERIOD_S`` of the vehicle's time."""
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self.source:
-            return []
+            return 0
         mtype = msg.get_type()
-        if mtype not in WANTED or MAG_MESSAGES.get(mtype) in self.unusable:
-            return []
-        t = message_time_s(msg)
-        if t is not None and t < self._boot_t - 1.0:  # the vehicle rebooted
-            self._last_cut = {i: -math.inf for i in self._last_cut}
-            self._pending = []
+        index = MAG_MESSAGES.get(mtype, 0)
+        if mtype not in WANTED or index in self.unusable:
+            return 0
+        if mtype == "RAW_IMU":
+            t: float | None = msg.time_usec * 1e-6
+        elif mtype != "GPS_RAW_INT":
+            t = msg.time_boot_ms * 1e-3
+        else:
+            t = None
         if t is not None:
+            if t < self._boot_t - 1.0:  # the vehicle rebooted: what waits is of the old boot
+                self._last_cut = {i: -math.inf for i in self._last_cut}
+                self._rows = MessageRows(self.source)
+                self._epoch += 1
+                self._first_s = -math.inf
+                self._latest.clear()
+                self._flushed_s = -math.inf
             self._boot_t = t
-            if hasattr(msg, "_timestamp"):  # arrival on our clock, as a gyrocompass's
-                self._arrival.append(msg._timestamp - t)
-        self._pending.append(msg)
+            if self._first_s == -math.inf:
+                self._first_s = t
+            stamp = getattr(msg, "_timestamp", None)
+            if stamp is not None:  # arrival on our clock, as a gyrocompass's
+                self._arrival.append(stamp - t)
+        if not (index and self.state == State.PUSHING):  # parameters in flux: not collected
+            self._rows.add(msg)
         if mtype == "ATTITUDE":
             self._attitude = (msg.roll, msg.pitch, msg.rollspeed, msg.pitchspeed, t)
-        if mtype in MAG_MESSAGES:
-            return self._heading(msg, MAG_MESSAGES[mtype], t)
-        return []
+        elif index:
+            self._latest[index] = (t, msg.xmag, msg.ymag, msg.zmag)
+        if t is not None and t - self._flushed_s >= FLUSH_PERIOD_S:
+            if self._flushed_s == -math.inf:
+                self._flushed_s = t  # the first flush waits a period of data
+            elif self.state == State.PUSHING:  # no field is taken: what waits stays bounded
+                _trim(self._rows, t - CONTEXT_S, -math.inf)
+            elif self.auto_flush or t - self._flushed_s >= MAX_BUFFER_S:
+                self.flush()  # (the service's flushes stalled, e.g. by a long solve: bounded)
+        return index
 
     def flush(self) -> int:
-        """Align what is buffered into the reservoirs; return the number of samples added."""
-        rows = MessageRows(self.source)
-        for m in self._pending:
-            rows.add(m)
+        """Align what is buffered into the reservoirs, here and now; return the number of
+        samples added. :meth:`flush_job` is the same in two halves, for a worker thread."""
+        job = self.flush_job()
+        return self.finish_flush(job())
+
+    @property
+    def boot_time_s(self) -> float:
+        """The vehicle's boot time of its latest timed message."""
+        return self._boot_t
+
+    def flush_due(self, min_period_s: float = FLUSH_PERIOD_S) -> bool:
+        """Time for a flush: a quarter of the time collected since the vehicle booted (or we
+        joined), at least ``min_period_s`` and at most ``FLUSH_PERIOD_S`` of its time since the
+        last one — often while the first samples come, in cheap batches later."""
+        period = min(FLUSH_PERIOD_S, max(min_period_s, 0.25 * (self._boot_t - self._first_s)))
+        return self._boot_t - self._flushed_s >= period
+
+    def flush_job(self) -> Callable[[], _Flushed]:
+        """Take the buffered rows (a swap: cheap, on the caller's thread) and return the job
+        that aligns them into the reservoirs — CPU-bound, run aside while :meth:`take` goes
+        on; hand its result to :meth:`finish_flush` back on this thread."""
+        rows, self._rows = self._rows, MessageRows(self.source)
+        self._rows.clock = rows.clock  # one boot clock: the detached rows no longer tick it
+        self._flushed_s = self._boot_t
+        arrival, epoch, cuts = list(self._arrival), self._epoch, dict(self._last_cut)
+        params = self.params  # replaced, never changed, by set_params: those of these rows
+        return lambda: self._align(rows, arrival, epoch, cuts, params)
+
+    def finish_flush(self, done: _Flushed) -> int:
+        """Put back the rows a later flush still needs, in front of those taken meanwhile."""
+        if done.epoch != self._epoch:  # the vehicle rebooted meanwhile: they are of the old boot
+            return done.added
+        self._last_cut = done.last_cut
+        kept, new = done.kept, self._rows
+        new.mag = {name: kept.mag[name] + new.mag[name] for name in new.mag}
+        for name in ("attitude", "gps", "global_position", "system_time", "gps_unix",
+                     "record_time"):
+            setattr(new, name, getattr(kept, name) + getattr(new, name))
+        return done.added
+
+    def _align(self, rows: MessageRows, arrival: list[float], epoch: int,
+               last_cut: dict[int, float], params: dict[str, float]) -> _Flushed:
+        """The flush's work on detached rows (thread-safe: touches no row :meth:`take` adds
+        to; the reservoirs lock). What stays buffered afterwards: the magnetometer rows not
+        yet aligned, ``CONTEXT_S`` of attitude and position, a tail of clock offsets."""
         data = rows.log_data("live")
+        boot_t = rows.clock.t_s
         if len(data.attitude.t_s) < 2 or not data.mags:
-            return 0
+            _trim(rows, boot_t - CONTEXT_S, boot_t - MAG_WAIT_S)
+            return _Flushed(rows, last_cut, epoch, 0)
         cut = float(data.attitude.t_s.max()) - ALIGN_MARGIN_S
         data = replace(data, param_events=tuple(ParamEvent(math.nan, int(data.attitude.boot[-1]),
-                                                           k, v) for k, v in self.params.items()))
+                                                           k, v) for k, v in params.items()))
         gps = gps_yaw_track(data)
-        gyro = self._gyro_track(int(data.attitude.boot[-1]))
+        gyro = self._gyro_track(int(data.attitude.boot[-1]), arrival)
         if self.reference is None:  # once: the reservoir must not mix references
-            self.reference = choose_reference(self.settings.reference, self.params,
+            self.reference = choose_reference(self.settings.reference, params,
                                               gps_yaw=gps is not None,
                                               gyrocompass=gyro is not None)
         track = {"gps-yaw": gps, "gyrocompass": gyro}.get(self.reference.yaw_source)
         if self.reference.yaw_source in ("gps-yaw", "gyrocompass") and track is None:
-            self._last_cut = {i: cut for i in self._last_cut}  # no reference now: skip
-            return 0
+            _trim(rows, cut - CONTEXT_S, cut)  # no reference now: skip
+            return _Flushed(rows, {i: cut for i in last_cut}, epoch, 0)
         added = 0
         for mag in data.mags:
-            keep = (mag.t_s > self._last_cut[mag.index]) & (mag.t_s <= cut)
+            keep = (mag.t_s > last_cut[mag.index]) & (mag.t_s <= cut)
             if not keep.any() or (self.settings.compass not in (None, mag.index)):
                 continue
             sub = MagStream(mag.index, mag.message, mag.t_s[keep], mag.boot[keep],
@@ -217,22 +344,29 @@ class Collector:
                           lag_s=self.lag_s)
             except LogError:
                 self.rejected += len(sub.t_s)  # e.g. no GPS fix yet: nothing to align against
-                self._last_cut[mag.index] = cut
+                last_cut[mag.index] = cut
                 continue
             self.rejected += sum(s.rejected.values())
             self._measure_lag(s)
-            orientation = self._orientation(mag.index)
+            orientation = self._orientation(mag.index, params)
             self.reservoirs.setdefault(mag.index, SampleReservoir(self._capacity)).add(
                 s, orientation)
             self.messages[mag.index] = mag.message
-            self._last_cut[mag.index] = cut
+            last_cut[mag.index] = cut
             added += len(s)
             self._declination_deg = float(np.degrees(np.arctan2(s.field_ned_mG[-1, 1],
                                                                 s.field_ned_mG[-1, 0])))
         self._year = geomag.decimal_year(cut + data.unix_offset_s) \
             if math.isfinite(data.unix_offset_s) else None
-        self._pending = _keep_from(self._pending, cut - CONTEXT_S)
-        return added
+        _trim(rows, cut - CONTEXT_S, cut)
+        return _Flushed(rows, last_cut, epoch, added)
+
+    def buffered(self) -> int:
+        """Rows waiting in the buffer (all streams): bounded, whatever the time at sea."""
+        r = self._rows
+        return (sum(len(v) for v in r.mag.values()) + len(r.attitude) + len(r.gps)
+                + len(r.global_position) + len(r.system_time) + len(r.gps_unix)
+                + len(r.record_time) + len(r.params))
 
     def _measure_lag(self, s: Any) -> None:
         """Residual lag of a fresh, continuous chunk under the current calibration (the
@@ -262,16 +396,16 @@ class Collector:
             self.lag_s += step
             self._lag_sum = [0.0, 0.0]
 
-    def _gyro_track(self, boot: int) -> YawTrack | None:
+    def _gyro_track(self, boot: int, arrival: list[float]) -> YawTrack | None:
         """The gyrocompass's recent headings on the vehicle's boot clock: both are stamped on
         arrival by our clock, so the arrival offset of the vehicle's messages maps them."""
-        if self.gyrocompass is None or not self._arrival:
+        if self.gyrocompass is None or not arrival:
             return None
         track = self.gyrocompass()
         ok = track.valid
         if np.count_nonzero(ok) < 2:
             return None
-        t = track.unix_s[ok] - float(np.median(self._arrival))
+        t = track.unix_s[ok] - float(np.median(arrival))
         return YawTrack(t, np.full(len(t), boot, dtype=np.int64),
                         np.radians(track.heading_true_deg[ok]), "gyrocompass")
 
@@ -284,18 +418,22 @@ class Collector:
         on it: CPU-bound, so the service runs it in a thread while messages keep coming."""
         self._update_lag()
         lag = LagEstimate(self.lag_s, 0.0, 0)
-        samples = [replace(res.samples(self._orientation(index)), lag=lag)
-                   for index, res in sorted(self.reservoirs.items())
-                   if len(res) >= self.min_samples]
+        chosen = [(res, self._orientation(index)) for index, res in sorted(self.reservoirs.items())
+                  if len(res) >= self.min_samples]
         year = self.settings.decimal_year or self._year
-        if not samples or year is None:
+        if not chosen or year is None:
             return None
         params, settings, reference = dict(self.params), self.settings, self.reference
-        return lambda: calibrate_samples(samples, params, settings, year, reference)
+
+        def job() -> Calibration:  # the reservoirs' snapshot is taken in the job (they lock)
+            samples = [replace(res.samples(orientation), lag=lag) for res, orientation in chosen]
+            return calibrate_samples(samples, params, settings, year, reference)
+        return job
 
     def accept(self, cal: Calibration) -> None:
         self.solves += 1
         self.calibration = cal
+        self._affine.clear()
         self._corrections = {k: v for k, v in self._corrections.items()
                              if k[1] == id(self.params)}
 
@@ -311,8 +449,8 @@ class Collector:
         out = []
         by_index = {r.index: r for r in self.calibration.compasses} if self.calibration else {}
         for index, res in sorted(self.reservoirs.items()):
-            s = res.samples(np.eye(3))
             r = by_index.get(index)
+            s = res.samples(np.eye(3)) if r is None else None
             if r is not None:
                 o = r.observability
                 out.append(CompassProgress(index, len(res), o.heading_span_deg, o.roll_range_deg,
@@ -328,38 +466,64 @@ class Collector:
         return Progress(self.state, self._boot_t, tuple(out), self.solves, message)
 
     # --- heading -------------------------------------------------------------------------
-    def _orientation(self, index: int) -> np.ndarray:
-        return ardupilot.CompassCorrection.from_params(index, self.params).orientation
+    def _orientation(self, index: int, params: dict[str, float] | None = None) -> np.ndarray:
+        return ardupilot.CompassCorrection.from_params(
+            index, self.params if params is None else params).orientation
 
-    def _heading(self, msg: Any, index: int, t: float | None) -> list[Heading]:
-        if self._attitude is None or t is None:
-            return []
-        field = np.array([[msg.xmag, msg.ymag, msg.zmag]], dtype=float)
-        if not field.any():
-            return []
+    def heading(self, index: int) -> Heading | None:
+        """The compensated heading of compass ``index`` at its latest sample, tilted by the
+        latest ATTITUDE carried to the sample's time by its rates (None before both came).
+        Scalar arithmetic on a cached affine map: computed only when an output wants one."""
+        latest = self._latest.get(index)
+        if self._attitude is None or latest is None:
+            return None
+        t, x, y, z = latest
+        if not (x or y or z):
+            return None
         roll, pitch, roll_rate, pitch_rate, t_att = self._attitude
         dt = min(max(t - t_att, -0.2), 0.2)  # the tilt at the mag sample, from the rates
         roll, pitch = roll + roll_rate * dt, pitch + pitch_rate * dt
-        current = self._correction(index, self.params)
+        m = self._affine.get(index)
+        if m is None:
+            m = self._affine[index] = self._heading_map(index)
+        if m.dequantise:  # ArduPilot truncates toward zero: the middle of the interval
+            x, y, z = (v + math.copysign(0.5, v) if v else 0.0 for v in (x, y, z))
+        (a, b, c), (d, e, f), (g, h, k) = m.matrix
+        bx, by, bz = (a * x + b * y + c * z + m.offset[0], d * x + e * y + f * z + m.offset[1],
+                      g * x + h * y + k * z + m.offset[2])
+        # frames.level: Ry(pitch) @ Rx(roll) @ body, in scalars (the hot path)
+        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        x1, x2 = cr * by - sr * bz, sr * by + cr * bz
+        lx, ly, lz = cp * bx + sp * x2, x1, cp * x2 - sp * bx
+        mag_deg = math.degrees(math.atan2(-ly, lx)) % 360.0
+        decl = self._declination_deg + m.declination_anomaly_deg
+        true_deg = (mag_deg + decl) % 360.0 if math.isfinite(decl) else math.nan
+        horizontal = math.hypot(lx, ly)
+        return Heading(index, t, mag_deg, true_deg, decl, m.predicted_deg, m.calibrated,
+                       math.hypot(m.predicted_deg, m.declination_sigma_deg),
+                       math.sqrt(bx * bx + by * by + bz * bz), horizontal, lz,
+                       math.degrees(math.atan2(lz, horizontal)), m.vehicle_error_deg)
+
+    def _heading_map(self, index: int) -> _HeadingMap:
+        """Published field -> compensated body field of compass ``index``, under the current
+        parameters and calibration: affine (undoing ArduPilot's correction, then the Poisson
+        model's, eq. (1)), so taken from the exact maps at 0 and the unit vectors."""
         r = self._result(index)
-        if r is not None and self.calibration is not None:
-            # raw in the frame the model was fitted in (the orientation at solve time)
-            fitted_in = self._correction(index, self.calibration.current_params).orientation
-            body = r.fit.model.correct(current.undo(ardupilot.dequantise(field)) @ fitted_in.T)
-            predicted = r.observability.predicted_heading_error_deg
-            decl = self._declination_deg + r.anomaly.declination_deg  # the local field's
-            decl_sigma = r.declination_sigma_deg
-        else:
-            body, predicted = field, math.nan
-            decl, decl_sigma = self._declination_deg, math.nan
-        lvl = frames.level(body, roll, pitch)[0]  # once: the hot path (frames.heading's way)
-        mag_deg = math.degrees(math.atan2(-lvl[1], lvl[0])) % 360.0
-        true_deg = float(frames.wrap_360(mag_deg + decl)) if math.isfinite(decl) else math.nan
-        horizontal, vertical = float(np.hypot(lvl[0], lvl[1])), float(lvl[2])
-        return [Heading(index, t, mag_deg, true_deg, decl, predicted, r is not None,
-                        float(np.hypot(predicted, decl_sigma)), float(np.linalg.norm(body)),
-                        horizontal, vertical, math.degrees(math.atan2(vertical, horizontal)),
-                        r.vehicle_error_deg if r is not None else math.nan)]
+        if r is None or self.calibration is None:
+            return _HeadingMap(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
+                               (0.0, 0.0, 0.0), False, math.nan, 0.0, math.nan, False,
+                               math.nan)
+        current = self._correction(index, self.params)
+        # raw in the frame the model was fitted in (the orientation at solve time)
+        fitted_in = self._correction(index, self.calibration.current_params).orientation
+        points = np.vstack([np.zeros(3), np.eye(3)])
+        body = r.fit.model.correct(current.undo(points) @ fitted_in.T)
+        offset, matrix = body[0], (body[1:] - body[0]).T
+        return _HeadingMap(tuple(tuple(float(v) for v in row) for row in matrix),  # type: ignore[arg-type]
+                           tuple(float(v) for v in offset), True,  # type: ignore[arg-type]
+                           r.observability.predicted_heading_error_deg,
+                           r.anomaly.declination_deg, r.declination_sigma_deg, True,
+                           r.vehicle_error_deg)
 
     def _result(self, index: int):
         if self.calibration is None or self.calibration.status != "ok":

@@ -18,6 +18,7 @@ Published fields are int16 that ArduPilot truncated toward zero (a C float-to-in
 
 from __future__ import annotations
 
+import threading
 import weakref
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -329,6 +330,18 @@ def _concat(a: CompassSamples, b: CompassSamples) -> CompassSamples:
                    **{n: np.concatenate([getattr(a, n), getattr(b, n)]) for n in _ROWS})
 
 
+def _concat_all(parts: list[CompassSamples]) -> CompassSamples:
+    """:func:`_concat` of many at once (one copy of each array)."""
+    first = parts[0]
+    keys = {k for p in parts for k in p.rejected}
+    quality = first.quality
+    for p in parts[1:]:
+        quality = quality + p.quality
+    return replace(first, rejected={k: sum(p.rejected.get(k, 0) for p in parts) for k in keys},
+                   quality=quality,
+                   **{n: np.concatenate([getattr(p, n) for p in parts]) for n in _ROWS})
+
+
 def _take(s: CompassSamples, keep: NDArray[np.bool_] | slice) -> CompassSamples:
     return replace(s, **{n: getattr(s, n)[keep] for n in _ROWS})
 
@@ -366,26 +379,54 @@ class SampleReservoir:
 
     The raw field is kept in the sensor frame, so a change of orientation (after a reboot with
     a new custom rotation) leaves the stored samples valid; :meth:`samples` returns them in the
-    body-aligned frame of the orientation given.
+    body-aligned frame of the orientation given. Chunks are merged (and the spread kept, an
+    O(capacity) step) once a quarter of the capacity waits, or when the samples are read:
+    adding a chunk costs little. ``cells_seen`` counts the attitude cells (heading, roll,
+    pitch) ever filled: new information for a solve. Thread-safe (a solve reads it aside).
     """
 
     capacity: int = 20000
     _store: CompassSamples | None = None
     added: int = 0
+    cells_seen: int = 0
+    _chunks: list[CompassSamples] = field(default_factory=list, repr=False)
+    _waiting: int = 0
+    _known: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, np.int64), repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def add(self, chunk: CompassSamples, orientation: Array) -> None:
         """Add samples whose ``raw_mG`` is in the frame of ``orientation`` (3, 3)."""
         if len(chunk) == 0:
             return
         sensor = replace(chunk, raw_mG=chunk.raw_mG @ orientation)  # r_s = O^T r_b (rows)
-        merged = sensor if self._store is None else _concat(self._store, sensor)
+        cells = np.unique(_cells(sensor))
+        with self._lock:
+            new = np.setdiff1d(cells, self._known, assume_unique=True)
+            if len(new):  # bounded by the attitudes a hull can take, not by time
+                self._known = np.union1d(self._known, new)
+                self.cells_seen += len(new)
+            self._chunks.append(sensor)
+            self._waiting += len(sensor)
+            self.added += len(chunk)
+            if self._waiting >= max(self.capacity // 4, 1):
+                self._merge()
+
+    def _merge(self) -> None:
+        if not self._chunks:
+            return
+        parts = ([] if self._store is None else [self._store]) + self._chunks
+        merged = parts[0] if len(parts) == 1 else _concat_all(parts)
         self._store = _take(merged, spread_keep(_cells(merged), self.capacity))
-        self.added += len(chunk)
+        self._chunks, self._waiting = [], 0
 
     def samples(self, orientation: Array) -> CompassSamples | None:
-        if self._store is None:
+        with self._lock:
+            self._merge()
+            store = self._store
+        if store is None:
             return None
-        return replace(self._store, raw_mG=self._store.raw_mG @ orientation.T)
+        return replace(store, raw_mG=store.raw_mG @ orientation.T)
 
     def __len__(self) -> int:
-        return 0 if self._store is None else len(self._store)
+        stored = 0 if self._store is None else len(self._store)
+        return min(self.capacity, stored + self._waiting)

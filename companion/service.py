@@ -33,6 +33,7 @@ from companion.live import Collector, Heading, Progress, State
 from companion.pipeline import Calibration, Settings
 from companion.samples import CompassSamples, SampleReservoir
 from companion.vehicle_params import push_selection
+from companion.schedule import SolveSchedule
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,7 @@ NEEDED_PARAMS = (
 CUSTOM_ROTATION_PARAMS = [f"CUST_ROT{k}_{a}" for k in (1, 2) for a in ("ROLL", "PITCH", "YAW")]
 STREAMS = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE")
 MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING = 5, 4
+MQTT_PERIOD_S = 0.2  # the heading topic's period
 
 
 @dataclass(frozen=True)
@@ -56,7 +58,7 @@ class RunConfig:
     source_system: int = 1
     source_component: int = 191
     rate_hz: float = 20.0  # magnetometer and attitude streams requested
-    solve_period_s: float = 5.0
+    solve_period_s: float = 5.0  # at most one solve this often, and only on new information
     push: bool = False
     push_limit_deg: float = 0.1  # push only when the predicted error is below this
     push_min_span_deg: float = 270.0  # ... and the headings seen span this much (a swing)
@@ -100,7 +102,7 @@ def save_state(state_dir: Path, collector: Collector) -> None:
     """Collected samples (sensor frame) and the last calibration, written atomically."""
     state_dir.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, Any] = {}
-    for index, res in collector.reservoirs.items():
+    for index, res in list(collector.reservoirs.items()):  # (a flush may add one meanwhile)
         s = res.samples(np.eye(3))  # raw kept in the sensor frame
         if s is None:
             continue
@@ -168,6 +170,10 @@ class Service:
         self._last_nvf: dict[int, float] = {}
         self._last_mqtt = 0.0
         self._headings: dict[int, Heading] = {}
+        self._last_heading: dict[int, float] = {}  # compass -> when its heading was last made
+        self.schedule = SolveSchedule(min_period_s=cfg.solve_period_s)
+        self._persist_task: asyncio.Task[None] | None = None
+        self._persist_cal: Calibration | None = None
         self._done = asyncio.Event()
 
     def say(self, text: str, severity: int = MAV_SEVERITY_NOTICE) -> None:
@@ -194,6 +200,8 @@ class Service:
     async def start(self) -> None:
         vehicle = await self.link.wait_vehicle(self.cfg.heartbeat_timeout_s)
         self.collector = Collector(self.cfg.settings, source=vehicle)
+        self.collector.auto_flush = False  # solve_loop flushes, in a worker thread
+        self.schedule.min_samples = self.collector.min_samples
         if self.cfg.state_dir is not None:
             n = load_state(self.cfg.state_dir, self.collector)
             if n:
@@ -212,23 +220,40 @@ class Service:
         if lost:  # one more try for what a lossy link swallowed
             got.update(await self.params.read(lost, timeout_s=5.0))
         self.collector.set_params(got)
+        self.schedule.invalidate()  # solve again under the parameters now
         for index, names in self.collector.unusable.items():
             self.say(f"compass {index} left out: {', '.join(names)} not read from the vehicle, "
                      "so its correction cannot be undone", MAV_SEVERITY_WARNING)
 
+    def heading_period_s(self) -> float:
+        """How often a compass's heading is made: as often as the fastest output wants it."""
+        rates = [self.cfg.nvf_hz, self.cfg.nmea_rate_hz if self.nmea is not None else 0.0,
+                 1.0 / MQTT_PERIOD_S if self.mqtt is not None else 0.0]
+        return 1.0 / max(rates)
+
     async def consume(self) -> None:
-        assert self.collector is not None
+        """Per message only what must be: the collector takes it; a heading is made (and
+        published) when an output is due one. Nothing slow runs here (see solve_loop)."""
+        c = self.collector
+        assert c is not None
+        period_s, last = self.heading_period_s(), self._last_heading
         async for msg in self.link.messages:
             if not hasattr(msg, "_timestamp"):
                 msg._timestamp = time.time()  # arrival time, as a tlog would record it
-            for h in self.collector.add(msg):
-                self.publish(h)
+            index = c.take(msg)
+            if index:
+                now = time.monotonic()
+                if now - last.get(index, -math.inf) >= period_s:
+                    h = c.heading(index)
+                    if h is not None:
+                        last[index] = now
+                        self.publish(h, now)
 
-    def publish(self, h: Heading) -> None:
+    def publish(self, h: Heading, now: float | None = None) -> None:
         self._headings[h.index] = h
         if self.web is not None:
             self.web.heading(h)
-        now = time.monotonic()
+        now = time.monotonic() if now is None else now
         if now - self._last_nvf.get(h.index, 0.0) >= 1.0 / self.cfg.nvf_hz:
             self._last_nvf[h.index] = now
             boot_ms = int(h.boot_time_s * 1000) & 0xFFFFFFFF
@@ -247,7 +272,7 @@ class Service:
                                  h.heading_true_deg) else None,
                              variation_deg=h.declination_deg if math.isfinite(
                                  h.declination_deg) else None, valid=True)
-        if self.mqtt is not None and now - self._last_mqtt >= 0.2:
+        if self.mqtt is not None and now - self._last_mqtt >= MQTT_PERIOD_S:
             self._last_mqtt = now
             self.mqtt.heading({"time": time.time(), "boot_time_s": h.boot_time_s, "compasses": [
                 {"index": x.index, "heading_mag_deg": x.heading_mag_deg,
@@ -261,15 +286,23 @@ class Service:
                 for x in self._headings.values()]})
 
     async def solve_loop(self) -> None:
+        """Flushes and solves, each in a worker thread (numpy releases the GIL; what Python is
+        left yields every switch interval), so the heading output never waits for them; a
+        solve when the schedule says the samples carry new information."""
         c = self.collector
         assert c is not None
         while True:
-            await asyncio.sleep(self.cfg.solve_period_s)
+            await asyncio.sleep(min(1.0, 0.5 * self.cfg.solve_period_s))
             if c.state == State.PUSHING:  # a push from the page: the vehicle's parameters are
                 continue  # changing under what is buffered (set_params drops it afterwards)
-            c.flush()
-            if not c.ready_to_solve():
+            if c.flush_due(self.cfg.solve_period_s):
+                job = c.flush_job()
+                c.finish_flush(await asyncio.to_thread(job))
+            why = self.schedule.due(time.monotonic(), c.boot_time_s, c.reservoirs)
+            if why is None:
                 continue
+            log.debug("solving: %s", why)
+            self.schedule.started(time.monotonic(), c.boot_time_s, c.reservoirs, why)
             before = c.state
             if before in (State.COLLECTING, State.READY):
                 self.set_state(State.SOLVING)
@@ -281,6 +314,7 @@ class Service:
                 cal = None
             if cal is not None:
                 c.accept(cal)
+                self.persist_soon(cal)
                 self.after_solve(cal, before)
             elif before in (State.COLLECTING, State.READY):
                 self.set_state(before)
@@ -289,16 +323,52 @@ class Service:
                     and self.push_status is None and self.pushable(cal):
                 await self.do_push(cal)
 
-    def after_solve(self, cal: Calibration, before: State) -> None:
+    def persist_soon(self, cal: Calibration) -> None:
+        """:meth:`persist` in the background, the latest calibration only (one at a time)."""
+        self._persist_cal = cal
+        if self._persist_task is None or self._persist_task.done():
+            self._persist_task = asyncio.create_task(self._persist_latest())
+
+    async def _persist_latest(self) -> None:
+        while self._persist_cal is not None:
+            cal, self._persist_cal = self._persist_cal, None
+            try:
+                await self.persist(cal)
+            except Exception as exc:  # noqa: BLE001 - a full disk must not stop the heading
+                self.say(f"could not write the reports: {exc}", MAV_SEVERITY_WARNING)
+
+    async def finish_persisting(self, timeout_s: float = 60.0) -> None:
+        if self._persist_task is not None:
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(asyncio.shield(self._persist_task), timeout_s)
+
+    async def persist(self, cal: Calibration) -> None:
+        """The samples and reports to --state-dir and the calibration to MQTT, made in a worker
+        thread and the plot in a process of its own (matplotlib holds the GIL for tenths of a
+        second), published from here."""
         from companion.outputs import report
 
         c = self.collector
         assert c is not None
-        if self.cfg.state_dir is not None:
-            save_state(self.cfg.state_dir, c)
-            report.write_reports(cal, self.cfg.state_dir / "calibration", "live")
-        if self.mqtt is not None:
-            self.mqtt.calibration(report.calibration_json(cal, f"live {self.cfg.endpoint}"))
+
+        def write() -> dict[str, Any] | None:
+            if self.cfg.state_dir is not None:
+                save_state(self.cfg.state_dir, c)
+                report.write_reports(cal, self.cfg.state_dir / "calibration", "live",
+                                     plot=_ProcessPlot())
+            if self.mqtt is None:
+                return None
+            return report.calibration_json(cal, f"live {self.cfg.endpoint}")
+
+        if self.cfg.state_dir is None and self.mqtt is None:
+            return
+        doc = await asyncio.to_thread(write)
+        if doc is not None and self.mqtt is not None:
+            self.mqtt.calibration(doc)
+
+    def after_solve(self, cal: Calibration, before: State) -> None:
+        c = self.collector
+        assert c is not None
         if self.web is not None:
             self.web.calibration(cal)
         if before in (State.COLLECTING, State.READY, State.SOLVING):
@@ -424,12 +494,42 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None) -> RunResult:
             for t in tasks + waits:
                 t.cancel()
             await asyncio.gather(*tasks, *waits, return_exceptions=True)
+            await svc.finish_persisting()
             if cfg.state_dir is not None:
                 svc.collector.flush()  # what is still buffered is kept too
                 if svc.collector.reservoirs:
                     save_state(cfg.state_dir, svc.collector)
         return RunResult(svc.collector.state, svc.collector.calibration, svc.push_status,
                          svc.pushed, svc.collector.progress(), svc.collector)
+
+
+class _ProcessPlot:
+    """report.write_reports's plotter (PlotChild's shape) drawing deviation.png in a process of
+    its own, started per plot: matplotlib would hold this process's GIL for tenths of a second
+    (the heading output stalled), and a fork beside running threads is not safe."""
+
+    _CODE = ("import pickle, sys; from companion.outputs.report import draw_deviation_png; "
+             "draw_deviation_png(*pickle.load(sys.stdin.buffer))")
+
+    def __init__(self) -> None:
+        self._proc: Any = None
+        self._job: bytes = b""
+
+    def draw(self, cards: Any, path: Path) -> None:
+        import pickle
+        import subprocess
+
+        self._job = pickle.dumps((cards, path))
+        self._proc = subprocess.Popen([sys.executable, "-c", self._CODE], stdin=subprocess.PIPE,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    def wait(self) -> None:
+        from companion.outputs.report import ReportError
+
+        _, err = self._proc.communicate(self._job, timeout=120.0)
+        if self._proc.returncode != 0:
+            last = (err.decode(errors="replace").strip().splitlines() or ["the plotter died"])[-1]
+            raise ReportError(f"could not draw deviation.png: {last}")
 
 
 async def _until_not_pushing(svc: Service) -> None:

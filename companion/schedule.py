@@ -1,0 +1,70 @@
+"""When the live companion solves again: when the new samples carry new information. Pure.
+
+A solve of full reservoirs costs some 0.12 s of CPU (0.5 s on a Raspberry Pi); solving every
+few seconds whatever came made it the live loop's largest cost, and at sea, on a steady course,
+nothing changes between two solves. :class:`SolveSchedule` says a solve is due when:
+
+- ``first``: no solve yet, and a compass has the samples a fit needs;
+- ``parameters``: the vehicle's parameters changed (a push, a reboot): :meth:`invalidate`;
+- ``new attitudes``: the reservoirs filled attitude cells (15° of heading × 2° of roll × 1° of
+  pitch, :func:`companion.samples.spread_keep`'s cells) that were empty at the last solve — at
+  least ``new_cells_fraction`` of those filled then, and at least one;
+- ``refresh``: ``refresh_s`` of the vehicle's time since the last solve, samples added since
+  (the lag, the local field and the noise estimates follow a slow drift);
+
+and never sooner than ``min_period_s`` (wall clock) after the last one. Times are arguments.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from companion.samples import SampleReservoir
+
+
+@dataclass
+class SolveSchedule:
+    min_period_s: float = 5.0  # wall clock, between the starts of two solves
+    refresh_s: float = 300.0  # the vehicle's time
+    new_cells_fraction: float = 0.02
+    min_samples: int = 200
+    _last_wall_s: float = -math.inf
+    _last_data_s: float = -math.inf
+    _cells: int = 0
+    _added: int = 0
+    _invalid: bool = True
+    reasons: dict[str, int] = field(default_factory=dict)  # solves started, by reason
+
+    def due(self, wall_s: float, data_s: float,
+            reservoirs: Mapping[int, SampleReservoir]) -> str | None:
+        """Why a solve is due now (see the module doc), else None."""
+        if wall_s - self._last_wall_s < self.min_period_s:
+            return None
+        if not any(len(r) >= self.min_samples for r in reservoirs.values()):
+            return None
+        if self._last_wall_s == -math.inf:
+            return "first"
+        if self._invalid:
+            return "parameters"
+        cells = sum(r.cells_seen for r in reservoirs.values())
+        if cells - self._cells >= max(1, math.ceil(self.new_cells_fraction * self._cells)):
+            return "new attitudes"
+        added = sum(r.added for r in reservoirs.values())
+        if data_s - self._last_data_s >= self.refresh_s and added > self._added:
+            return "refresh"
+        return None
+
+    def started(self, wall_s: float, data_s: float, reservoirs: Mapping[int, SampleReservoir],
+                reason: str) -> None:
+        """A solve starts on what the reservoirs hold now."""
+        self._last_wall_s, self._last_data_s = wall_s, data_s
+        self._cells = sum(r.cells_seen for r in reservoirs.values())
+        self._added = sum(r.added for r in reservoirs.values())
+        self._invalid = False
+        self.reasons[reason] = self.reasons.get(reason, 0) + 1
+
+    def invalidate(self) -> None:
+        """The parameters changed: solve again at the next chance."""
+        self._invalid = True

@@ -1,0 +1,192 @@
+"""The live loop's weight and steadiness: the heading output never waits for a solve, solves
+come on new information only, and the collector's memory is bounded (issue 16, item 3)."""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import sitl
+from companion.live import FLUSH_PERIOD_S, Collector
+from companion.pipeline import Settings
+from companion.samples import CompassSamples, SampleReservoir
+from companion.schedule import SolveSchedule
+
+
+def chunk(heading_deg: float, n: int = 400, t0_s: float = 0.0, roll_deg: float = 10.0,
+          seed: int = 0) -> CompassSamples:
+    """``n`` samples at one heading, rolling ±``roll_deg`` (8 s) and pitching ±3° (2 s): the
+    same attitudes again in every 8 s."""
+    rng = np.random.default_rng(seed)
+    t = t0_s + 0.02 * np.arange(n)
+    roll = np.radians(roll_deg) * np.sin(2 * np.pi * t / 8.0)
+    pitch = np.radians(3.0) * np.sin(2 * np.pi * t / 2.0)
+    field = rng.normal(0.0, 1.0, (n, 3)) + [200.0, 0.0, 450.0]
+    return CompassSamples(1, "RAW_IMU", t, np.zeros(n, np.int64), field, field, roll, pitch,
+                          np.full(n, np.radians(heading_deg)), np.full(n, 60.0),
+                          np.full(n, 30.0), np.tile([150.0, 10.0, 480.0], (n, 1)))
+
+
+def test_the_schedule_solves_on_new_attitudes_and_time_not_on_the_clock():
+    res = SampleReservoir(2000)
+    reservoirs = {1: res}
+    s = SolveSchedule(min_period_s=5.0, refresh_s=300.0, min_samples=200)
+    res.add(chunk(10.0, n=100, roll_deg=1.0), np.eye(3))
+    assert s.due(0.0, 2.0, reservoirs) is None  # too few samples for a fit
+    res.add(chunk(10.0, n=400, t0_s=8.0), np.eye(3))
+    assert s.due(1.0, 10.0, reservoirs) == "first"
+    s.started(1.0, 10.0, reservoirs, "first")
+    cells = res.cells_seen
+    for k in range(1, 20):  # the same heading and tilts, again and again: nothing new
+        res.add(chunk(10.0, n=400, t0_s=16.0 + 8.0 * k, seed=k), np.eye(3))
+        assert s.due(1.0 + 10.0 * k, 10.0 + 8.0 * k, reservoirs) is None, k
+    assert res.cells_seen <= cells + 1  # (rounding at a cell's edge)
+    res.add(chunk(100.0, n=400, t0_s=170.0), np.eye(3))  # a turn: new headings
+    assert res.cells_seen > cells
+    assert s.due(300.0, 178.0, reservoirs) == "new attitudes"
+    s.started(300.0, 178.0, reservoirs, "new attitudes")
+    assert s.due(303.0, 180.0, reservoirs) is None  # never sooner than min_period_s
+    res.add(chunk(100.0, n=400, t0_s=480.0, seed=99), np.eye(3))
+    assert s.due(400.0, 477.0, reservoirs) is None  # 299 s of data: not yet
+    assert s.due(400.0, 478.0, reservoirs) == "refresh"
+    s.started(400.0, 478.0, reservoirs, "refresh")
+    assert s.due(500.0, 900.0, reservoirs) is None  # time alone, no sample added: nothing new
+    s.invalidate()  # a push changed the parameters
+    assert s.due(500.0, 900.0, reservoirs) == "parameters"
+    assert s.reasons == {"first": 1, "new attitudes": 1, "refresh": 1}
+
+
+def feed(collector, sim, until_s: float, rate_hz: float, every_s: float = 5.0,
+         each=lambda: None) -> int:
+    """The simulator's packets, parsed as the link does (its framer), into the collector
+    (which flushes by itself); ``each()`` every ``every_s`` simulated s. Returns messages."""
+    import collections
+
+    from companion.link.framing import Framer
+    from companion.link.signing import SigningParser
+    from sitl.server import request_logging_rates
+
+    request_logging_rates(sim, rate_hz, 5.0)
+    framer = Framer(SigningParser(None).parse_buffer, collections.Counter())
+    n = 0
+    while sim.elapsed_s < until_s - 1e-9:
+        packets = sim.advance(every_s)
+        for (t_us, _), msg in zip(packets, framer.feed(b"".join(p for _, p in packets))):
+            msg._timestamp = t_us * 1e-6
+            collector.take(msg)
+            n += 1
+        each()
+    return n
+
+
+@pytest.mark.parametrize(("scenario", "most", "least"), [
+    ("roll_only_fixed_heading", 6, 1),  # one heading: the first solve, a refresh or two
+    ("moderate_turn", 200, 8),  # a turn through all headings: solves while it turns
+])
+def test_solves_follow_new_information(scenario, most, least):
+    """Against the simulator for 20 simulated minutes, solving when the schedule says (the
+    service's rule, with data time for the wall clock): a steady heading is not solved again
+    and again (every 5 s would be 240 solves), a turn is."""
+    sim = sitl.Simulator(sitl.load_scenario(scenario), seed=1)
+    c = Collector(Settings(), source=(1, 1))
+    c.set_params(sim.params.snapshot())
+    s = SolveSchedule(min_period_s=5.0, refresh_s=300.0)
+
+    def check():
+        why = s.due(c.boot_time_s, c.boot_time_s, c.reservoirs)
+        if why is not None:
+            s.started(c.boot_time_s, c.boot_time_s, c.reservoirs, why)
+
+    feed(c, sim, 1200.0, 20.0, each=check)
+    solves = sum(s.reasons.values())
+    assert least <= solves <= most, s.reasons
+    assert s.reasons.get("first") == 1
+    if scenario == "roll_only_fixed_heading":
+        assert s.reasons.get("refresh", 0) <= 1200.0 / 300.0
+
+
+def test_the_collectors_memory_is_bounded_over_hours():
+    """Two simulated hours at 50 Hz into a small reservoir: the rows left between flushes, the
+    reservoirs, the cells seen and the arrival offsets stay bounded; the Python heap grows by
+    less than a megabyte between the first half hour and the end."""
+    import tracemalloc
+
+    sim = sitl.Simulator(sitl.load_scenario("moderate_turn"), seed=1)
+    c = Collector(Settings(), source=(1, 1), capacity=3000)
+    c.set_params(sim.params.snapshot())
+    buffered: list[int] = []
+    traced: list[float] = []
+    tracemalloc.start()
+    try:
+        feed(c, sim, 7200.0, 50.0, every_s=60.0, each=lambda: (
+            buffered.append(c.buffered()), traced.append(tracemalloc.get_traced_memory()[0])))
+    finally:
+        tracemalloc.stop()
+    # what waits between flushes: at most a flush period and a few seconds of every stream
+    # (3 at 50 Hz, 2 at 5 Hz, 1 Hz ones; and each timed one's clock-offset row, cut to 512)
+    per_s = 3 * 50 + 2 * 5 + 5
+    assert max(buffered) <= (FLUSH_PERIOD_S + 5.0) * per_s, max(buffered)
+    assert all(len(r) <= 3000 for r in c.reservoirs.values())
+    assert all(len(r._chunks) <= 3 for r in c.reservoirs.values())
+    assert len(c._arrival) <= 256 and len(c._corrections) <= 6
+    growth_mb = (max(traced[30:]) - max(traced[:30])) / 2**20
+    assert growth_mb < 1.0, growth_mb
+    assert math.isfinite(c.boot_time_s) and c.boot_time_s == pytest.approx(7200.0, abs=1.0)
+
+
+def test_the_heading_output_has_no_gap_across_solves(tmp_path):
+    """`companion run` (its service, with --state-dir: the reports are written after every
+    solve) in its own process beside the built-in simulator at real time, over a real TCP
+    socket: the vehicle hears HDG_MAG1 at the output's rate with no gap over two of its periods
+    and no value staler than that, while the companion solves several times (it used to stall
+    0.5-1.1 s after every solve, then send 5-9° stale values). The output at 2 Hz: on this
+    loaded 2-core machine the operating system alone delays a process by a few tenths of a
+    second now and then (benchmarks/live.py measures the gaps at 5 and 20 Hz)."""
+    nvf_hz = 2.0
+    heard: list[tuple[float, str, float]] = []  # (receipt, name or text, staleness s)
+
+    class Recording(sitl.Simulator):
+        def receive(self, msg):
+            if msg.get_type() == "NAMED_VALUE_FLOAT" and msg.name == "HDG_MAG1":
+                heard.append((time.monotonic(), "HDG_MAG1",
+                              self.elapsed_s - msg.time_boot_ms * 1e-3))
+            elif msg.get_type() == "STATUSTEXT":
+                heard.append((time.monotonic(), msg.text, math.nan))
+            return super().receive(msg)
+
+    sim = Recording(sitl.load_scenario("moderate_turn"), seed=2)
+    with sitl.BackgroundServer(sim, listen="tcp:127.0.0.1:0", speedup=1.0) as srv:
+        code = ("import asyncio, pathlib, sys; from companion import service; "
+                "asyncio.run(service.run(service.RunConfig(endpoint=sys.argv[1], "
+                f"nvf_hz={nvf_hz}, solve_period_s=1.0, max_run_s=150.0, "
+                "state_dir=pathlib.Path(sys.argv[2]))))")
+        proc = subprocess.Popen([sys.executable, "-c", code, f"tcp:127.0.0.1:{srv.port}",
+                                 str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            deadline = time.monotonic() + 120.0
+            while time.monotonic() < deadline and sum(
+                    "SOLVING" in h[1] for h in heard[:]) < 4:
+                time.sleep(0.5)
+            time.sleep(2.0)  # and the output after the last solve
+        finally:
+            proc.terminate()
+            out, err = proc.communicate(timeout=60)
+    assert "Traceback" not in err, err
+    solves = [t for t, text, _ in heard if "SOLVING" in text]
+    assert len(solves) >= 4, out
+    assert (tmp_path / "calibration" / "deviation.png").exists()  # the reports were written
+    values = [(t, stale) for t, name, stale in heard if name == "HDG_MAG1"]
+    t = np.array([v[0] for v in values])
+    t = t[t > solves[0] - 1.0]  # from a second before the first solve
+    period_s = 1.0 / nvf_hz
+    gaps = np.diff(t)
+    assert len(gaps) > 10 and gaps.max() <= 2 * period_s, (gaps.max(), len(gaps))
+    stale = np.array([v[1] for v in values if v[0] > solves[0] - 1.0])
+    assert stale.max() <= 2 * period_s, stale.max()
