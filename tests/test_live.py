@@ -389,10 +389,11 @@ def test_the_collectors_buffer_stays_bounded_gps_included():
     collector.set_params(sim.params.snapshot())
     sizes = []
     feed(collector, sim, 240.0, 50.0, lambda: sizes.append((
-        len(collector._pending), sum(m.get_type() == "GPS_RAW_INT" for m in collector._pending))))
+        collector.buffered(), len(collector._rows.gps))))
     assert sum(len(r) for r in collector.reservoirs.values()) > 2 * 4000  # it did collect
-    assert max(n for n, _ in sizes[4:]) <= 1.2 * min(n for n, _ in sizes[4:])  # flat
-    assert max(g for _, g in sizes) <= 20  # 5 Hz GPS: the seconds of context, not minutes
+    # flat: at most a flush period (30 s) of the streams and their context, whatever the time
+    assert max(n for n, _ in sizes) <= (30 + 5) * (3 * 50 + 2 * 5 + 5)
+    assert max(g for _, g in sizes) <= 5 * (30 + 5)  # 5 Hz GPS: a flush period, not minutes
 
 
 def test_a_compass_whose_correction_was_only_partly_read_is_left_out():

@@ -5,7 +5,7 @@ per field); the live loop receives RAW_IMU, SCALED_IMU2/3 and ATTITUDE at up to 
 :class:`Framer` cuts the byte stream into frames itself (``bytes.find`` for the markers, the
 length from the header), checks every frame's CRC (CRC-16/MCRF4XX over the bytes after the
 marker up to the end of the payload, then the message's CRC_EXTRA: mavlink.io serialization),
-and decodes the messages of :data:`FAST` with one ``struct.unpack_from`` into a
+and decodes the messages of :data:`FAST` (those the collector reads) with one ``struct.unpack_from`` into a
 :class:`FastMessage` — a named tuple with pymavlink's field names and accessors
 (``get_type``, ``get_srcSystem``, ...). Every other frame, and every signed frame whose
 signature does not check, is handed whole to pymavlink's parser, so what it decodes and how it
@@ -39,7 +39,8 @@ except ImportError:  # pragma: no cover - fastcrc comes with pymavlink
     def crc16(data: bytes) -> int:
         return int(mavlink.x25crc(data).crc)
 
-FAST = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE")
+FAST = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT",
+        "SYSTEM_TIME")  # what the collector reads; pymavlink decodes any other in ~20 µs
 _CRC_EXTRA = [int(x) for x in CRC_EXTRA]  # per msgid, -1: not in the dialect
 _MARKERS = (MARKER_V1, MARKER_V2)
 
