@@ -12,7 +12,9 @@ nothing changes between two solves. :class:`SolveSchedule` says a solve is due w
 - ``refresh``: ``refresh_s`` of the vehicle's time since the last solve, samples added since
   (the lag, the local field and the noise estimates follow a slow drift);
 
-and never sooner than ``min_period_s`` (wall clock) after the last one. Times are arguments.
+and never sooner than ``min_period_s`` (wall clock) after the last one, nor sooner than the
+last solve's CPU time over ``max_duty`` (solves take at most that share of a core: 1 %, a
+solve of 0.12 s at most every 12 s). Times are arguments.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ from companion.samples import SampleReservoir
 class SolveSchedule:
     min_period_s: float = 5.0  # wall clock, between the starts of two solves
     refresh_s: float = 300.0  # the vehicle's time
-    new_cells_fraction: float = 0.02
+    new_cells_fraction: float = 0.10
+    max_duty: float = 0.01
+    last_cost_s: float = 0.0  # CPU time of the last solve (:meth:`cost`)
     min_samples: int = 200
     _last_wall_s: float = -math.inf
     _last_data_s: float = -math.inf
@@ -40,7 +44,7 @@ class SolveSchedule:
     def due(self, wall_s: float, data_s: float,
             reservoirs: Mapping[int, SampleReservoir]) -> str | None:
         """Why a solve is due now (see the module doc), else None."""
-        if wall_s - self._last_wall_s < self.min_period_s:
+        if wall_s - self._last_wall_s < max(self.min_period_s, self.last_cost_s / self.max_duty):
             return None
         if not any(len(r) >= self.min_samples for r in reservoirs.values()):
             return None
@@ -64,6 +68,10 @@ class SolveSchedule:
         self._added = sum(r.added for r in reservoirs.values())
         self._invalid = False
         self.reasons[reason] = self.reasons.get(reason, 0) + 1
+
+    def cost(self, cpu_s: float) -> None:
+        """The CPU time the solve just finished took."""
+        self.last_cost_s = cpu_s
 
     def invalidate(self) -> None:
         """The parameters changed: solve again at the next chance."""

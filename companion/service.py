@@ -308,7 +308,7 @@ class Service:
                 self.set_state(State.SOLVING)
             job = c.solve_job()
             try:
-                cal = await asyncio.to_thread(job) if job else None
+                cal = await asyncio.to_thread(_cpu_timed, job, self.schedule) if job else None
             except (FitError, ParamError, np.linalg.LinAlgError) as exc:
                 log.info("solve failed, collecting on: %s", exc)  # too little data yet
                 cal = None
@@ -530,6 +530,15 @@ class _ProcessPlot:
         if self._proc.returncode != 0:
             last = (err.decode(errors="replace").strip().splitlines() or ["the plotter died"])[-1]
             raise ReportError(f"could not draw deviation.png: {last}")
+
+
+def _cpu_timed(job: Any, schedule: SolveSchedule) -> Any:
+    """Run a solve job and tell the schedule its CPU time (this thread's)."""
+    t0 = time.thread_time()
+    try:
+        return job()
+    finally:
+        schedule.cost(time.thread_time() - t0)
 
 
 async def _until_not_pushing(svc: Service) -> None:
