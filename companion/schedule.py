@@ -13,8 +13,8 @@ nothing changes between two solves. :class:`SolveSchedule` says a solve is due w
   (the lag, the local field and the noise estimates follow a slow drift);
 
 and never sooner than ``min_period_s`` (wall clock) after the last one, nor sooner than the
-last solve's CPU time over ``max_duty`` (solves take at most that share of a core: 1 %, a
-solve of 0.12 s at most every 12 s). Times are arguments.
+last solve's CPU time over ``max_duty`` of the vehicle's time (solves take at most that share
+of a core per second at sea: 1 %, a solve of 0.12 s at most every 12 s). Times are arguments.
 """
 
 from __future__ import annotations
@@ -44,8 +44,10 @@ class SolveSchedule:
     def due(self, wall_s: float, data_s: float,
             reservoirs: Mapping[int, SampleReservoir]) -> str | None:
         """Why a solve is due now (see the module doc), else None."""
-        if wall_s - self._last_wall_s < max(self.min_period_s, self.last_cost_s / self.max_duty):
+        if wall_s - self._last_wall_s < self.min_period_s:
             return None
+        if data_s - self._last_data_s < self.last_cost_s / self.max_duty:
+            return None  # (the vehicle's time: CPU per message bounded, at any replay speed)
         if not any(len(r) >= self.min_samples for r in reservoirs.values()):
             return None
         if self._last_wall_s == -math.inf:

@@ -257,14 +257,15 @@ class Service:
         if now - self._last_nvf.get(h.index, 0.0) >= 1.0 / self.cfg.nvf_hz:
             self._last_nvf[h.index] = now
             boot_ms = int(h.boot_time_s * 1000) & 0xFFFFFFFF
-            for name, value in ((f"HDG_MAG{h.index}", h.heading_mag_deg),
-                                (f"HDG_TRUE{h.index}", h.heading_true_deg),
-                                (f"HDG_ERR{h.index}", h.predicted_error_deg),
-                                (f"HDG_TERR{h.index}", h.true_error_deg),
-                                (f"HDG_VERR{h.index}", h.vehicle_error_deg)):
-                with contextlib.suppress(Exception):
-                    self.link.send_nowait(self.link.mav.named_value_float_encode(
-                        boot_ms, name.encode(), float(value)))
+            encode = self.link.mav.named_value_float_encode
+            with contextlib.suppress(Exception):  # one write for them all
+                self.link.send_many_nowait([encode(boot_ms, name.encode(), float(value))
+                                            for name, value in (
+                                                (f"HDG_MAG{h.index}", h.heading_mag_deg),
+                                                (f"HDG_TRUE{h.index}", h.heading_true_deg),
+                                                (f"HDG_ERR{h.index}", h.predicted_error_deg),
+                                                (f"HDG_TERR{h.index}", h.true_error_deg),
+                                                (f"HDG_VERR{h.index}", h.vehicle_error_deg))])
         first = min(self._headings)
         if self.nmea is not None and h.index == first:
             self.nmea.update(heading_mag_deg=h.heading_mag_deg,

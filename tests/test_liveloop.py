@@ -63,8 +63,8 @@ def test_the_schedule_solves_on_new_attitudes_and_time_not_on_the_clock():
     s.started(500.0, 900.0, reservoirs, "parameters")
     s.cost(0.3)  # that solve took 0.3 s of CPU: the next not within 30 s (1 % of a core)
     s.invalidate()
-    assert s.due(529.0, 930.0, reservoirs) is None
-    assert s.due(531.0, 930.0, reservoirs) == "parameters"
+    assert s.due(600.0, 929.0, reservoirs) is None
+    assert s.due(600.0, 931.0, reservoirs) == "parameters"
 
 
 def feed(collector, sim, until_s: float, rate_hz: float, every_s: float = 5.0,

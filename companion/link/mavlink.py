@@ -392,6 +392,23 @@ class MavlinkLink:
         self.mav.send(msg)
         self._counts["messages_sent"] += 1
 
+    def send_many_nowait(self, msgs: list[Message]) -> None:
+        """Several messages packed in one write (one system call, where a loopback TCP send
+        costs the sender the receiver's work too): pymavlink's ``MAVLink.send`` for each."""
+        if self._transport is None:
+            raise LinkError(f"not connected to {self.endpoint}", endpoint=str(self.endpoint))
+        if self._signing is not None:
+            raise_timestamp(self._signing, time.time())
+        mav, out = self.mav, []
+        for msg in msgs:
+            buf = msg.pack(mav)
+            out.append(buf)
+            mav.seq = (mav.seq + 1) % 256
+            mav.total_packets_sent += 1
+            mav.total_bytes_sent += len(buf)
+        self._write(b"".join(out))
+        self._counts["messages_sent"] += len(msgs)
+
     def _write(self, data: bytes) -> None:
         transport = self._transport
         if transport is None:
