@@ -122,6 +122,7 @@ def main() -> int:
     from accuracy import main as accuracy
     from localfield import main as localfield
     from live import main as live
+    from liveloop import main as liveloop
 
     def attitude_errors() -> list[str]:  # the simulator's reference errors beside real SITL's
         real = sorted(str(p) for p in (ROOT / "tests" / "data" / "sitl").glob("*.tlog"))
@@ -143,7 +144,8 @@ def main() -> int:
               ("Calibration study on real ArduPilot SITL logs", sitl_study),
               ("Accuracy against the simulator's truth", accuracy),
               ("Local field against the chart", localfield),
-              ("Live companion: CPU and latency", live)]
+              ("Live companion: CPU and latency", live),
+              ("Live loop: CPU per message with solves, heading gaps and staleness", liveloop)]
 
     def load() -> list[str]:  # its own process: the memory measured is the collector's alone
         hours = os.environ.get("BENCH_LOAD_HOURS", "1")  # benchmarks/load.py alone: 8 h

@@ -1,0 +1,230 @@
+"""The live loop's weight and steadiness: CPU per message (solves included), the heading
+output's gaps and staleness, and memory over a simulated day (issue 16, item 3).
+
+    python benchmarks/liveloop.py [--seconds 60] [--day-hours 24 --day-speedup 100]
+
+The simulator runs in its own process (``companion sitl --listen``) at real time, streaming
+RAW_IMU, SCALED_IMU2 and ATTITUDE at the rate asked; the companion's service runs here, with
+its solves scheduled as in ``companion run`` (on new information, in a worker thread). CPU is
+this process's CPU time, all its threads (framing, the collector, flushes, solves,
+publishing), over the messages received in the window after a warm-up. The heading output is
+HDG_MAG1 (NAMED_VALUE_FLOAT) at ``NVF_HZ``: its longest gap between two sends, and its
+staleness — the time from the arrival of the magnetometer message it was made from (stamped
+as the link hands it over) to its send. Latency is the same per published heading.
+
+``--day-hours``: the simulator at ``--day-speedup`` (``companion sitl --speedup``) over a real
+socket, the service here for that much simulated time: its resident memory over the day.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from companion import service  # noqa: E402
+from companion.live import State  # noqa: E402
+
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+NVF_HZ = 20.0  # the heading output measured (the default is 5 Hz)
+
+
+class TimedService(service.Service):
+    """The service, recording when each message arrived and when its heading went out."""
+
+    count = 0
+    latencies_s: list[float]
+    sends: list[tuple[float, float]]  # (monotonic send time, staleness s) of HDG_MAG1
+
+    async def consume(self) -> None:
+        self.latencies_s, self.sends = [], []
+        link = self.link
+        dispatch = link._dispatch
+
+        def stamped(msg):  # arrival, as the link hands it over
+            msg._timestamp = time.time()
+            self.count += 1
+            dispatch(msg)
+
+        link._dispatch = stamped
+        await super().consume()
+
+    def publish(self, h, now=None) -> None:
+        super().publish(h, now)
+        if h.index == 1:
+            sent = time.time()
+            self.latencies_s.append(sent - self._arrival)
+            self.sends.append((time.monotonic(), sent - self._arrival))
+
+    _arrival = 0.0
+
+
+def _timed_take(collector, svc: TimedService) -> None:
+    take = collector.take
+
+    def timed(msg):
+        svc._arrival = msg._timestamp
+        return take(msg)
+
+    collector.take = timed
+
+
+def start_sim(port: int, rate_hz: float, speedup: float = 1.0) -> subprocess.Popen:
+    """The simulator in its own process, once it listens (a loaded machine: up to 60 s)."""
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--scenario", "moderate_turn",
+                             "--listen", f"tcp:127.0.0.1:{port}", "--speedup", str(speedup)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return proc
+        time.sleep(0.2)
+    proc.terminate()
+    raise RuntimeError("the simulator did not listen within 60 s")
+
+
+async def warm_state(state_dir: Path, rate_hz: float, sim_s: float = 900.0,
+                     speedup: float = 40.0) -> None:
+    """A companion that has been at sea a while: ``sim_s`` simulated seconds collected (the
+    simulator at ``speedup``) into ``state_dir``, which the measured run starts from."""
+    port = free_port()
+    sim = start_sim(port, rate_hz, speedup)
+    try:
+        await service.run(service.RunConfig(endpoint=f"tcp:127.0.0.1:{port}", rate_hz=rate_hz,
+                                            state_dir=state_dir, max_run_s=sim_s / speedup))
+    finally:
+        sim.terminate()
+        sim.wait(10)
+
+
+async def measure(rate_hz: float, seconds: float, warmup_s: float = 5.0,
+                  state_dir: Path | None = None) -> dict[str, float]:
+    """At real time; from the samples in ``state_dir`` (a companion at sea a while), else
+    from nothing (the first minute: solves come often while every sample is new)."""
+    port = free_port()
+    sim = start_sim(port, rate_hz)
+    try:
+        cfg = service.RunConfig(endpoint=f"tcp:127.0.0.1:{port}", rate_hz=rate_hz,
+                                nvf_hz=NVF_HZ)
+        async with service.MavlinkLink(cfg.endpoint) as link:
+            svc = TimedService(cfg, link)
+            await svc.start()
+            if state_dir is not None:  # (not cfg.state_dir: no reports written meanwhile)
+                service.load_state(state_dir, svc.collector)
+            _timed_take(svc.collector, svc)
+            task = asyncio.create_task(svc.consume())
+            solver = asyncio.create_task(svc.solve_loop())
+            await asyncio.sleep(warmup_s)
+            solves0 = svc.collector.solves
+            cpu0, n0, wall0 = time.process_time(), svc.count, time.perf_counter()
+            svc.latencies_s.clear()
+            svc.sends.clear()
+            await asyncio.sleep(seconds)
+            cpu, n, wall = time.process_time() - cpu0, svc.count - n0, time.perf_counter() - wall0
+            lat = np.array(svc.latencies_s)
+            sends = np.array(svc.sends)
+            task.cancel()
+            solver.cancel()
+            await asyncio.gather(task, solver, return_exceptions=True)
+        return {"rate_hz": rate_hz, "messages_per_s": n / wall, "cpu_us_per_message": 1e6 * cpu / n,
+                "cpu_percent": 100 * cpu / wall, "latency_median_us": 1e6 * float(np.median(lat)),
+                "latency_p99_us": 1e6 * float(np.percentile(lat, 99)),
+                "gap_max_s": float(np.diff(sends[:, 0]).max()),
+                "stale_max_s": float(sends[:, 1].max()),
+                "solves": svc.collector.solves - solves0,
+                "state": svc.collector.state.value if svc.collector else State.COLLECTING.value}
+    finally:
+        sim.terminate()
+        sim.wait(10)
+
+
+def rss_mb() -> float:
+    import os
+
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+async def day(hours: float, speedup: float, samples: int = 12) -> list[tuple[float, float, int]]:
+    """(simulated h, RSS MB, rows buffered) over ``hours`` against the simulator at
+    ``speedup`` over a real socket, the service as ``companion run`` runs it."""
+    port = free_port()
+    sim = start_sim(port, 20.0, speedup)
+    rows: list[tuple[float, float, int]] = []
+    try:
+        cfg = service.RunConfig(endpoint=f"tcp:127.0.0.1:{port}")
+        async with service.MavlinkLink(cfg.endpoint) as link:
+            svc = service.Service(cfg, link)
+            await svc.start()
+            c = svc.collector
+            tasks = [asyncio.create_task(svc.consume()), asyncio.create_task(svc.solve_loop())]
+            step_h = hours / samples
+            while not rows or rows[-1][0] < hours - 1e-6:
+                while c.boot_time_s < (len(rows) + 1) * step_h * 3600.0:
+                    await asyncio.sleep(0.5)
+                rows.append((c.boot_time_s / 3600.0, rss_mb(), c.buffered()))
+                print(f"{rows[-1][0]:.2f} simulated h: RSS {rows[-1][1]:.0f} MB, "
+                      f"{rows[-1][2]} rows buffered, {c.solves} solves", file=sys.stderr,
+                      flush=True)
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+    finally:
+        sim.terminate()
+        sim.wait(10)
+    return rows
+
+
+def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100.0) -> list[str]:
+    rows = [f"| stream rate Hz, start | messages/s in | CPU µs/message (solves included) | CPU % of a "
+            f"core | solves in the window | HDG_MAG1 at {NVF_HZ:.0f} Hz: longest gap ms | its "
+            "staleness, max ms | latency median µs | latency p99 µs |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    import tempfile
+
+    for rate, warm in ((50.0, False), (50.0, True), (400.0, False), (400.0, True)):
+        with tempfile.TemporaryDirectory() as d:
+            if warm:
+                asyncio.run(warm_state(Path(d), rate))
+            r = asyncio.run(measure(rate, seconds, state_dir=Path(d) if warm else None))
+        start = "at sea 15 min" if warm else "from nothing"
+        rows.append(f"| {rate:.0f}, {start} | {r['messages_per_s']:.0f} | {r['cpu_us_per_message']:.1f} | "
+                    f"{r['cpu_percent']:.1f} | {r['solves']:.0f} | {1e3 * r['gap_max_s']:.0f} | "
+                    f"{1e3 * r['stale_max_s']:.1f} | {r['latency_median_us']:.0f} | "
+                    f"{r['latency_p99_us']:.0f} |")
+    print("\n".join(rows), flush=True)
+    if day_hours > 0:
+        d = asyncio.run(day(day_hours, day_speedup))
+        rows += ["", f"Memory over {day_hours:g} simulated hours (`companion sitl --speedup "
+                 f"{day_speedup:g}`, real socket, 20 Hz streams):", "",
+                 "| simulated h | RSS MB | rows buffered |", "|---:|---:|---:|",
+                 *(f"| {h:.1f} | {m:.0f} | {b:,} |" for h, m, b in d)]
+    print("\n".join(rows))
+    return rows
+
+
+if __name__ == "__main__":
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--day-hours", type=float, default=0.0)
+    p.add_argument("--day-speedup", type=float, default=100.0)
+    a = p.parse_args()
+    main(a.seconds, a.day_hours, a.day_speedup)
