@@ -158,7 +158,7 @@ def main() -> int:
         print(f"\n## {title}\n", flush=True)
         rows = fn()
         sections.append((title, list(rows) if rows else []))
-        if fn not in (accuracy, localfield, live, sitl_study) and rows:
+        if fn not in (accuracy, localfield, live, liveloop, sitl_study) and rows:
             print("\n".join(rows), flush=True)
     text = "# Benchmark results\n\nWritten by `make bench` (benchmarks/run.py).\n"
     for title, rows in sections:
