@@ -17,6 +17,7 @@ import contextlib
 import logging
 import math
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,7 +100,16 @@ _ARRAYS = ("t_s", "boot", "published_mG", "raw_mG", "roll_rad", "pitch_rad", "ya
 
 
 def save_state(state_dir: Path, collector: Collector) -> None:
-    """Collected samples (sensor frame) and the last calibration, written atomically."""
+    """Collected samples (sensor frame) and the last calibration, written atomically (one
+    writer at a time: the flushes and the reports both save, from worker threads)."""
+    with _SAVE_LOCK:
+        _save_state(state_dir, collector)
+
+
+_SAVE_LOCK = threading.Lock()
+
+
+def _save_state(state_dir: Path, collector: Collector) -> None:
     state_dir.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, Any] = {}
     for index, res in list(collector.reservoirs.items()):  # (a flush may add one meanwhile)
@@ -298,7 +308,9 @@ class Service:
                 continue  # changing under what is buffered (set_params drops it afterwards)
             if c.flush_due(self.cfg.solve_period_s):
                 job = c.flush_job()
-                c.finish_flush(await asyncio.to_thread(job))
+                added = c.finish_flush(await asyncio.to_thread(job))
+                if added and self.cfg.state_dir is not None:  # kept at every flush, not solve
+                    await asyncio.to_thread(save_state, self.cfg.state_dir, c)
             why = self.schedule.due(time.monotonic(), c.boot_time_s, c.reservoirs)
             if why is None:
                 continue
