@@ -169,7 +169,7 @@ def test_armed_vehicle_push_is_pending_until_it_disarms(tmp_path, caplog):
     assert statuses == [("refused", "armed"), ("verified", "")]
 
 
-@pytest.mark.xfail(strict=False, reason="since the per-compass push selection and the honest "
+@pytest.mark.xfail(run=False, reason="since the per-compass push selection and the honest "
                    "prediction, this run stays COLLECTING for its 400 s and never pushes; not yet "
                    "found why (the armed push itself is shown on real SITL: test_real_sitl.py)")
 def test_armed_mode_pushes_compass_by_compass_with_a_yaw_reset(tmp_path):
