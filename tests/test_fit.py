@@ -225,3 +225,11 @@ def test_yaw_free_rejects_spikes():
     fit = fit_yaw_free(raw, roll, pitch, np.tile(NED, (len(roll), 1)))
     assert 0.008 * len(raw) <= fit.outliers <= 0.012 * len(raw)
     assert independent_rms_deg(fit.model) < 0.1
+
+
+def test_stable_inverse_of_nothing_is_nothing():
+    """Every term held (no free term left): the honest covariance's inverse of a 0×0 block is
+    0×0, not an exception (a real-SITL straight run raised one)."""
+    from companion.estimation.fit import stable_inverse
+
+    assert stable_inverse(np.zeros((0, 0))).shape == (0, 0)

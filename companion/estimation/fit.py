@@ -75,7 +75,9 @@ class NormalEquations:
 
 def stable_inverse(m: Array, floor: float = 1e-12) -> Array:
     """Inverse of a symmetric PSD matrix; directions the data never excited get a huge variance
-    instead of an exception, so they show up as a huge predicted error."""
+    instead of an exception, so they show up as a huge predicted error. (0×0: no free term.)"""
+    if m.size == 0:
+        return np.zeros_like(m, dtype=float)
     vals, vecs = np.linalg.eigh(m)
     vals = np.maximum(vals, floor * max(float(vals.max()), 1e-300))
     return (vecs / vals) @ vecs.T
