@@ -5,8 +5,8 @@ Live: ``companion sitl`` and ``companion run --config companion.toml --http ...`
 processes over real sockets; the page must fill and change without a reload, and a push from it
 is refused while armed and with a wrong token, and verified when disarmed with the token.
 Report: ``report.html`` of a replay opened from the disk with no server, its figures those of
-calibration.json. Screenshots go to the test's tmp dir (and, when it exists,
-/work/h7-web-shots/)."""
+calibration.json. Screenshots go to the test's tmp dir (and, to look at them, to the folder
+named by COMPANION_SCREENSHOTS when it is set)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,8 @@ from companion.cli import build_parser
 from companion.outputs import views, web
 
 CHROMEDRIVER, CHROMIUM = Path("/usr/bin/chromedriver"), Path("/usr/bin/chromium")
-SHOTS = Path("/work/h7-web-shots")
+SHOTS = Path(os.environ.get("COMPANION_SCREENSHOTS", "")) \
+    if os.environ.get("COMPANION_SCREENSHOTS") else None
 TOKEN = "t0ken-for-the-test"
 WAIT_S = 40.0  # generous: a loaded 2-core machine
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,7 +135,7 @@ def browser():
 def shot(driver, tmp_path: Path, name: str) -> Path:
     path = tmp_path / name
     driver.save_screenshot(str(path))
-    if SHOTS.is_dir():
+    if SHOTS is not None and SHOTS.is_dir():
         shutil.copy(path, SHOTS / name)
     return path
 
