@@ -265,7 +265,10 @@ class Service:
 
     async def consume(self) -> None:
         """Per message only what must be: the collector takes it; a heading is made (and
-        published) when an output is due one. Nothing slow runs here (see solve_loop)."""
+        published) when an output is due one. Nothing slow runs here (see solve_loop). A
+        message that waited longer than an output period since it arrived (the backlog of the
+        start, while the parameters were read) is collected but makes no heading: a stale
+        heading is worse than none."""
         c = self.collector
         assert c is not None
         period_s, last = self.heading_period_s(), self._last_heading
@@ -273,7 +276,7 @@ class Service:
             if not hasattr(msg, "_timestamp"):
                 msg._timestamp = time.time()  # arrival time, as a tlog would record it
             index = c.take(msg)
-            if index:
+            if index and time.time() - msg._timestamp <= period_s:
                 now = time.monotonic()
                 if now - last.get(index, -math.inf) >= period_s:
                     h = c.heading(index)

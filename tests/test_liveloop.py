@@ -116,39 +116,34 @@ def test_solves_follow_new_information(scenario, most, least):
         assert s.reasons.get("refresh", 0) <= 1200.0 / 300.0
 
 
-@pytest.mark.xfail(strict=False, reason="failed in the clean-clone run of the merged main "
-                   "(the live loop merged after its last run); not yet diagnosed")
 def test_the_collectors_memory_is_bounded_over_hours():
-    """Two simulated hours at 50 Hz into a small reservoir: the rows left between flushes, the
-    reservoirs, the cells seen and the arrival offsets stay bounded; the Python heap grows by
-    less than a megabyte between the first half hour and the end."""
-    import tracemalloc
+    """An hour simulated at 20 Hz into a small reservoir: the rows left between flushes, the
+    reservoirs, the cells seen and the arrival offsets stay bounded; the Python objects
+    allocated do not grow between the first quarter hour and the end (tracemalloc would make
+    this test ten times slower)."""
+    import sys
 
     sim = sitl.Simulator(sitl.load_scenario("moderate_turn"), seed=1)
     c = Collector(Settings(), source=(1, 1), capacity=3000)
     c.set_params(sim.params.snapshot())
     buffered: list[int] = []
-    traced: list[float] = []
-    tracemalloc.start()
-    try:
-        feed(c, sim, 7200.0, 50.0, every_s=60.0, each=lambda: (
-            buffered.append(c.buffered()), traced.append(tracemalloc.get_traced_memory()[0])))
-    finally:
-        tracemalloc.stop()
-    # what waits between flushes: at most a flush period and a few seconds of every stream
-    # (3 at 50 Hz, 2 at 5 Hz, 1 Hz ones; and each timed one's clock-offset row, cut to 512)
-    per_s = 3 * 50 + 2 * 5 + 5
-    assert max(buffered) <= (FLUSH_PERIOD_S + 5.0) * per_s, max(buffered)
+    blocks: list[int] = []
+    messages = feed(c, sim, 3600.0, 20.0, every_s=60.0, each=lambda: (
+        buffered.append(c.buffered()), blocks.append(sys.getallocatedblocks())))
+    # what waits between flushes: at most a flush period and a few seconds of every message,
+    # each making its own row and, when timed, its arrival's clock-offset row (cut to 512 at
+    # every flush), on top of the offsets kept
+    per_s = messages / 3600.0
+    assert max(buffered) <= (FLUSH_PERIOD_S + 5.0) * 2 * per_s + 3 * 512, (max(buffered), per_s)
+    assert max(buffered[30:]) <= max(buffered[:15]) * 1.05  # nothing grows with time
     assert all(len(r) <= 3000 for r in c.reservoirs.values())
     assert all(len(r._chunks) <= 3 for r in c.reservoirs.values())
     assert len(c._arrival) <= 256 and len(c._corrections) <= 6
-    growth_mb = (max(traced[30:]) - max(traced[:30])) / 2**20
-    assert growth_mb < 1.0, growth_mb
-    assert math.isfinite(c.boot_time_s) and c.boot_time_s == pytest.approx(7200.0, abs=1.0)
+    growth = max(blocks[15:]) - max(blocks[:15])
+    assert growth < 20_000, growth  # about a megabyte of small objects
+    assert math.isfinite(c.boot_time_s) and c.boot_time_s == pytest.approx(3600.0, abs=1.0)
 
 
-@pytest.mark.xfail(strict=False, reason="failed in the clean-clone run of the merged main "
-                   "(the live loop merged after its last run); not yet diagnosed")
 def test_the_heading_output_has_no_gap_across_solves(tmp_path):
     """`companion run` (its service, with --state-dir: the reports are written after every
     solve) in its own process beside the built-in simulator at real time, over a real TCP

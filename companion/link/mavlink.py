@@ -761,7 +761,9 @@ class MavlinkLink:
             self._counts["bad_data"] += 1
             self._parser = self._new_parser()
             return
+        arrival_s = time.time()  # as a tlog records it: the heading output and the clock use it
         for msg in msgs or ():
+            msg._timestamp = arrival_s
             try:
                 self._dispatch(msg)
             except Exception:
