@@ -384,7 +384,6 @@ def test_lossy_link_parses_and_counts_what_the_simulator_did() -> None:
     assert heard.dropped / heard.offered == pytest.approx(0.2, abs=0.15)  # of ~60 packets
 
 
-@pytest.mark.xfail(strict=False, reason="failed in the clean-clone run: with the honest prediction the short lossy run ends insufficient; not yet re-timed")
 def test_live_collector_gets_samples_through_a_lossy_link() -> None:
     faults = FaultConfig(drop=0.2, duplicate=0.1, reorder=0.1, reorder_max=3)
     sim = Simulator(load_scenario("moderate_turn"), seed=3)
@@ -408,7 +407,7 @@ def test_live_collector_gets_samples_through_a_lossy_link() -> None:
 
                 def enough() -> bool:
                     return (len(c.reservoirs) == 2 and headings > 2000
-                            and min(len(r) for r in c.reservoirs.values()) > 1000)
+                            and min(len(r) for r in c.reservoirs.values()) > 6000)
 
                 while (now := loop.time()) < end and not enough():
                     try:
@@ -416,7 +415,6 @@ def test_live_collector_gets_samples_through_a_lossy_link() -> None:
                             msg = await link.messages.get()
                     except TimeoutError:
                         continue
-                    msg._timestamp = time.time()  # arrival, as the service stamps it
                     headings += len(c.add(msg))
                     if now >= flush_at:
                         c.flush()
@@ -425,8 +423,9 @@ def test_live_collector_gets_samples_through_a_lossy_link() -> None:
                 return c, headings
         c, headings = run(main())
     sizes = {i: len(r) for i, r in c.reservoirs.items()}
-    # at 20 Hz, 80 % of RAW_IMU / SCALED_IMU2 and ATTITUDE through, until enough came
-    assert set(sizes) == {1, 2} and min(sizes.values()) > 1000, sizes
+    # at 20 Hz, 80 % of RAW_IMU / SCALED_IMU2 and ATTITUDE through, until enough came (about
+    # 400 s of the turning ship: with fewer the honest prediction stays above 1°)
+    assert set(sizes) == {1, 2} and min(sizes.values()) > 6000, sizes
     assert headings > 2000
     cal = c.solve()
     assert cal is not None and cal.status == "ok"
