@@ -414,9 +414,11 @@ class Service:
             worst = max(r.observability.predicted_heading_error_deg for r in cal.compasses)
             if cal.status == "ok":
                 self.set_state(State.READY, f"predicted heading error {worst:.2f}°")
-            else:
+            else:  # the motion still missing, else why the fit is not good enough yet
                 self.set_state(State.COLLECTING, "; ".join(dict.fromkeys(
-                    m for r in cal.compasses for m in r.observability.missing_motion)))
+                    [m for r in cal.compasses for m in r.observability.missing_motion]
+                    or [f"compass {r.index}: {r.status_reason}" for r in cal.compasses
+                        if r.status != "ok"])))
 
     def pushable(self, cal: Calibration) -> bool:
         if cal.reference.circular:

@@ -169,14 +169,14 @@ def test_armed_vehicle_push_is_pending_until_it_disarms(tmp_path, caplog):
     assert statuses == [("refused", "armed"), ("verified", "")]
 
 
-@pytest.mark.xfail(run=False, reason="since the per-compass push selection and the honest "
-                   "prediction, this run stays COLLECTING for its 400 s and never pushes; not yet "
-                   "found why (the armed push itself is shown on real SITL: test_real_sitl.py)")
 def test_armed_mode_pushes_compass_by_compass_with_a_yaw_reset(tmp_path):
     """--push-armed-modes MANUAL: armed in MANUAL, the push goes at once, each compass out of
     use while its parameters are written (no custom orientation: that would need a reboot,
     refused while armed — PENDING), then EK3_SRC1_YAW 3 -> 0 -> 3 (the EKF's yaw reset);
-    everything verified and the use flags and the yaw source as they were.
+    everything verified and the use flags and the yaw source as they were. Compass 1's
+    soft-iron rotation cannot be written without a reboot: what the symmetric fit leaves on
+    the vehicle (about 1.7°) is accepted here by a looser --max-predicted-error-deg and push
+    limit.
     """
     from companion.push import parse_modes
 
@@ -187,10 +187,11 @@ def test_armed_mode_pushes_compass_by_compass_with_a_yaw_reset(tmp_path):
     async def body(url):
         await _arm(url, mode=0)  # MANUAL
         return await service.run(service.RunConfig(
-            endpoint=url, push=True, push_limit_deg=0.5, push_min_span_deg=1.0,
+            endpoint=url, push=True, push_limit_deg=3.0, push_min_span_deg=1.0,
             solve_period_s=1.0, push_armed_modes=parse_modes("MANUAL,HOLD"),
-            settings=dataclasses.replace(PERFECT_SETTINGS, max_dropped_rotation_deg=5.0),
-            state_dir=tmp_path / "state", max_run_s=400.0,  # no custom orientation (boot)
+            settings=dataclasses.replace(PERFECT_SETTINGS, max_dropped_rotation_deg=5.0,
+                                         max_predicted_error_deg=3.0),
+            state_dir=tmp_path / "state", max_run_s=400.0,  # generous: a loaded machine
             stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED, State.REFUSED,
                         State.PENDING)))
 
