@@ -221,9 +221,6 @@ def test_restart_resumes_from_the_state_dir(tmp_path):
     assert n1 and all(n2[i] >= n1[i] for i in n1)  # nothing collected was lost
 
 
-@pytest.mark.xfail(strict=False, reason="issue 14 (h2-accuracy, unfinished): with the honest "
-                   "prediction a short live run on a loaded machine had no calibration ok in time; "
-                   "not yet re-timed")
 def test_nmea_and_mqtt_outputs(tmp_path, broker):
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
@@ -438,9 +435,6 @@ def test_live_gyrocompass_is_the_reference_when_the_ekf_yaw_is_the_compass(tmp_p
     assert np.abs(diff).max() < 0.5  # arrival-time mapping and 5 Hz interpolation
 
 
-@pytest.mark.xfail(strict=False, reason="issue 14 (h2-accuracy, unfinished): with the honest "
-                   "prediction a short live run on a loaded machine had no calibration ok in time; "
-                   "not yet re-timed")
 def test_live_estimates_and_compensates_the_lag(tmp_path):
     import dataclasses
 
