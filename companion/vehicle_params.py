@@ -169,7 +169,8 @@ def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Setti
                     k.startswith("COMPASS_EXTERN") for k in exact.params) else "")
         new = _error(c.cf, c.grid, {**planned, **solution.params}, now, c.offset_deg)
         cur = _error(c.cf, c.grid, planned, now, c.offset_deg)
-        decision, reason = vehicle.decide(cur, new)
+        decision, reason = vehicle.decide(cur, new, vehicle.bias_heading_sigma_deg(
+            settings.vertical_bias_deg, c.cf.field_ned_mG))
         outcome = VehicleOutcome(method, decision, reason, new, cur, dict(solution.params),
                                  float(np.nan_to_num(c.exact_gain_deg)))
         if method == "symmetric fit" and np.isfinite(c.exact_gain_deg) \

@@ -350,9 +350,14 @@ def test_a_rotation_about_the_vertical_the_fit_does_not_fix_is_kept_as_the_vehic
         assert np.allclose(_written_model(cf, {}, True, Settings()).gain, fitted.gain)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14.2: under an EKF-like reference the fit of an "
-                   "exact compass moves by the reference's bias, which its σ does not count")
 def test_an_exact_compass_is_kept_under_an_ekf_like_reference(logs):
+    """Under an EKF-like reference the fit moves an exact compass by the reference's bias
+    (about 0.6° here, at an inclination near 72°): do no harm counts what such a bias makes;
+    the compasses far off are still changed."""
     truth, tlog = logs(exact_scenario(), perfect=False)
     cal = calibrate(read_log(tlog), Settings(force_external=True))
-    assert cal.compasses[1].vehicle.decision == "keep"
+    assert [r.vehicle.decision for r in cal.compasses] == ["change", "keep", "change"]
+    assert "reference's bias" in cal.compasses[1].vehicle.reason
+    # with a reference the user vouches has no bias, the same fit would change it
+    cal = calibrate(read_log(tlog), Settings(force_external=True, vertical_bias_deg=0.0))
+    assert cal.compasses[1].vehicle.decision == "change"

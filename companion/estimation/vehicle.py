@@ -202,21 +202,33 @@ def predict(correction: ardupilot.CompassCorrection, model: PoissonModel,
                         rms, float(np.max(np.abs(err))), float(fit_sigma_deg))
 
 
-HARM_SIGMAS = 2.0  # a change must gain this many σ_fit of vehicle heading, else keep
+HARM_SIGMAS = 2.0  # a change must gain this many σ of vehicle heading, else keep
 
 
-def decide(current: VehicleError, new: VehicleError) -> tuple[str, str]:
+def bias_heading_sigma_deg(vertical_bias_deg: float, field_ned_mG: ArrayLike) -> float:
+    """The heading error a constant roll/pitch bias of the reference (σ ``vertical_bias_deg``
+    per axis) makes: heading-errors paper (17)'s ``σB tan θ``, θ the field's inclination. The
+    fit takes such a bias into the soft iron (it is right in the biased vertical's frame), so
+    a change of calibration this small may be the bias of this voyage's reference, not the
+    compass: real EKFs' biases change from run to run."""
+    n, e, d = np.asarray(field_ned_mG, float)
+    return float(vertical_bias_deg * abs(d) / max(np.hypot(n, e), 1e-9))
+
+
+def decide(current: VehicleError, new: VehicleError, bias_deg: float = 0.0) -> tuple[str, str]:
     """Do no harm: ("change" | "keep", why). The current calibration is judged on the same fit
-    (its (V2) on the fitted model); the new set must be better by more than HARM_SIGMAS σ_fit."""
+    (its (V2) on the fitted model); the new set must be better by more than HARM_SIGMAS of
+    σ_fit and of what the reference's constant bias can make (``bias_deg``,
+    :func:`bias_heading_sigma_deg`), in quadrature."""
     gain = current.written_deg - new.written_deg
-    margin = HARM_SIGMAS * new.fit_sigma_deg
+    margin = HARM_SIGMAS * float(np.hypot(new.fit_sigma_deg, bias_deg))
     if gain > margin:
         return "change", (f"{current.written_deg:.3f}° now, {new.predicted_deg:.3f}° with the new "
                           f"parameters")
     return "keep", (f"keep the current calibration: it shows {current.written_deg:.3f}° on this "
                     f"fit, the new parameters {new.written_deg:.3f}°, not better by more than "
-                    f"{margin:.3f}° ({HARM_SIGMAS:.0f}σ of the fit)")
+                    f"{margin:.3f}° ({HARM_SIGMAS:.0f}σ of the fit and of the reference's bias)")
 
 
-__all__ = ["Grid", "SymmetricFit", "VehicleError", "decide", "fit_symmetric",
+__all__ = ["Grid", "SymmetricFit", "VehicleError", "bias_heading_sigma_deg", "decide", "fit_symmetric",
            "heading_errors_deg", "predict", "without_vertical_rotation"]
