@@ -56,6 +56,7 @@ class EarthField:
     inclination_sigma_deg: float
     intensity_sigma_nT: float
     chart: str = "WMM2025"  # the chart of the date: "WMM2010" ... "WMM2025", "WMMHR2025"
+    estimated: bool = False  # from the samples, not a chart (:func:`estimated_field`)
 
     @property
     def ned_mG(self) -> NDArray[np.float64]:
@@ -71,6 +72,9 @@ class EarthField:
 
     @property
     def declination_deg(self) -> float:
+        """NaN for a field estimated from the samples: no declination is known there."""
+        if self.estimated:
+            return float("nan")
         return float(np.degrees(np.arctan2(self.east_nT, self.north_nT)))
 
     @property
@@ -131,6 +135,24 @@ def earth_field(
     alt_hm = int(round(np.clip(alt_m, -1000.0, 850e3) / 100.0))  # 100 m steps
     return _cell(model, int(round(lat_deg / CELL_DEG)), int(round(lon / CELL_DEG)), alt_hm,
                  int(round(decimal_year / YEAR_STEP)))
+
+
+def estimated_field(total_mG: float, inclination_deg: float, yaw_offset_deg: float, why: str,
+                    decimal_year: float = float("nan")) -> EarthField:
+    """The field the solve needs where no chart can give it (``why``: "no position" or "no
+    date", and none given): the samples' own intensity and inclination
+    (:func:`companion.estimation.localfield.field_from_samples`). Its horizontal part points
+    ``yaw_offset_deg`` from the vehicle's yaw north, the frame that yaw is in (the solves'
+    starts use it; none of them sees it otherwise): it is no declination, and
+    :attr:`EarthField.declination_deg` is NaN, unknown. No position, no σ of a chart: the
+    inclination's is the solve's, which frees it (FREE_PRIOR_SIGMA)."""
+    t_nT, inc, dec = total_mG * 100.0, np.radians(inclination_deg), np.radians(
+        yaw_offset_deg if np.isfinite(yaw_offset_deg) else 0.0)
+    return EarthField("estimated", float("nan"), float("nan"), float("nan"), decimal_year,
+                      float(t_nT * np.cos(inc) * np.cos(dec)),
+                      float(t_nT * np.cos(inc) * np.sin(dec)), float(t_nT * np.sin(inc)),
+                      float("nan"), float("nan"), float("nan"),
+                      chart=f"estimated from the samples, {why}", estimated=True)
 
 
 def field_ned_mG(

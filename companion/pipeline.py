@@ -15,7 +15,7 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from companion import ardupilot, frames, geomag, insufficient, model, quality
+from companion import ardupilot, fieldfree, frames, geomag, insufficient, model, quality
 from companion.estimation.fit import OBSERVED_RATIO, FitError, PoissonFit, Prior, fit_poisson
 from companion.estimation.observability import (ErrorBudget, Observability, error_budget,
                                                 observability)
@@ -26,8 +26,8 @@ from companion.estimation.localfield import (ANOMALY_TERMS, FieldAnomaly, Measur
 from companion.estimation import uncertainty
 from companion.estimation.yawfree import fit_yaw_free, fit_yaw_free_joint
 from companion.vehicle_params import VehicleOutcome, VehicleWide, choose, vehicle_wide
-from companion.samples import (CompassSamples, ParamTimeline, YawTrack, align, describe_rates,
-                               thinned, with_lag)
+from companion.samples import (CompassSamples, ParamTimeline, YawTrack, align, chart_missing,
+                               describe_rates, thinned, with_lag)
 from companion.sources import LogData, LogError, MagStream
 
 Array = NDArray[np.float64]
@@ -165,6 +165,21 @@ def choose_reference(requested: str, params: dict[str, float], *, gps_yaw: bool,
     return Reference("attitude", False, ek3, att.reason, requested)
 
 
+def without_chart(reference: Reference, why: str) -> Reference:
+    """The reference where no chart gives the field (``why``: "no position" or "no date"): the
+    yaw-free solve, which needs no declination (:mod:`companion.fieldfree`); a heading
+    reference asked for by name needs the chart's declination, and is refused for it."""
+    if reference.requested not in ("auto", "none"):
+        raise insufficient.NoPosition() if why == "no position" else insufficient.NoDate()
+    if reference.yaw_source == "none":
+        return replace(reference, reason=f"{reference.reason}; {why}: the field is estimated "
+                       "from the samples")
+    return Reference("none", False, reference.ek3_src1_yaw, f"yaw-free solve: {why}, so the "
+                     f"field is estimated from the samples and the {reference.yaw_source} "
+                     "heading (true, against a declination not known here) is not used",
+                     reference.requested)
+
+
 def yaw_reference(params: dict[str, float]) -> Reference:
     """Is ATTITUDE.yaw independent of the compass? EKF3 source 1 decides."""
     value = params.get("EK3_SRC1_YAW")
@@ -221,14 +236,15 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
     earth_body = frames.earth_to_body(s.field_ned_mG, roll, pitch, yaw)  # T_i (eq. 4-5)
     errors = reference_errors(s, settings, reference)
     motion = uncertainty.Motion(s.t_s, s.boot, roll, pitch, yaw, s.field_ned_mG, errors)
-    if settings.local_field == "chart":
+    field_free = chart is not None and chart.estimated  # no chart: the samples' own field
+    if settings.local_field == "chart" and not field_free:
         estimate, why = (), tuple((n, "the chart is trusted (--local-field chart)")
                                   for n in ANOMALY_TERMS)
-    else:
+    else:  # field-free: the intensity too, about the samples' own at the current gain
         estimate, why = estimable_anomalies(reference.measured, reference.circular,
-                                            settings.known_scale)
+                                            settings.known_scale or field_free)
     anomaly = FieldAnomaly(not_estimated=why)
-    chart_sigma = None if chart is None else np.array([
+    chart_sigma = None if chart is None or field_free else np.array([
         np.radians(chart.declination_sigma_deg), np.radians(chart.inclination_sigma_deg),
         chart.intensity_sigma_nT / chart.total_nT])
     if reference.yaw_source == "none":
@@ -241,8 +257,9 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
             nonlocal anomaly
             joint = fit_yaw_free_joint(s.raw_mG, roll, pitch, s.field_ned_mG, start=start,
                                        prior=p, estimate=estimate, chart_sigma=chart_sigma,
-                                       known_scale=settings.known_scale, not_estimated=why,
-                                       motion=motion)
+                                       known_scale=settings.known_scale or field_free,
+                                       not_estimated=why, motion=motion,
+                                       free=estimate if field_free else ())
             anomaly = joint.anomaly
             return joint.fit
     elif not estimate:
@@ -359,10 +376,13 @@ def realise_all(fits: list[CompassFit], current: dict[str, float], settings: Set
 
 def calibrate_samples(samples: list[CompassSamples], params: dict[str, float],
                       settings: Settings, decimal_year: float,
-                      reference: Reference | None = None) -> Calibration:
+                      reference: Reference | None = None,
+                      earth_field: geomag.EarthField | None = None) -> Calibration:
     """Calibrate aligned samples of one or more compasses, given the vehicle's parameters now.
 
     The one code path of replay and live: both come here with samples from :func:`align`.
+    ``earth_field``: the field the samples were aligned with where no chart could give it
+    (:mod:`companion.fieldfree`); else the chart's at the middle sample.
     """
     warnings: list[str] = []
     has_compass_params = any(k.startswith("COMPASS_") for k in params)
@@ -378,12 +398,18 @@ def calibrate_samples(samples: list[CompassSamples], params: dict[str, float],
         warnings.append("CIRCULAR REFERENCE: " + reference.reason + "; the fit learns the "
                         "compass's own error and its accuracy figures cannot be trusted")
     mid = len(samples[0]) // 2
-    ef = geomag.earth_field(float(samples[0].lat_deg[mid]), float(samples[0].lon_deg[mid]), 0.0,
-                            decimal_year, settings.field_model)
+    ef = earth_field or geomag.earth_field(float(samples[0].lat_deg[mid]),
+                                           float(samples[0].lon_deg[mid]), 0.0, decimal_year,
+                                           settings.field_model)
+    if ef.estimated:
+        warnings.append(fieldfree.note(ef))
     results = realise_all(per_compass(lambda s: insufficient.fitting(
         s.index, lambda: _angles(s),
         lambda: fit_compass(s, settings, reference, params, ef)), samples),
                           params, settings, reference.measured, ef.declination_sigma_deg)
+    if ef.estimated:  # no declination is known: no true heading
+        results = [replace(r, declination_deg=np.full(len(r.declination_deg), np.nan))
+                   for r in results]
     for r in results:
         warnings.extend(r.solution.warnings)
         bad_input = quality.describe(r.index, r.samples.quality)
@@ -455,12 +481,20 @@ def calibrate(log: LogData, settings: Settings = Settings(),
     gps = gps_yaw_track(log)
     reference = choose_reference(settings.reference, params, gps_yaw=gps is not None,
                                  gyrocompass=gyrocompass is not None)
+    no_chart = chart_missing(log, settings.position, settings.decimal_year)
+    sample_field = None  # with no chart, the field-free solve's (companion/fieldfree.py)
+    if no_chart is not None:
+        reference = without_chart(reference, no_chart)
+        sample_field = fieldfree.sample_field(
+            log, mags, no_chart, max_gap_s=settings.max_gap_s,
+            decimal_year=settings.decimal_year, params=params,
+            prior_sigma_F=settings.prior_sigma_F, prior_sigma_M_mG=settings.prior_sigma_M_mG)
     track = {"gps-yaw": gps, "gyrocompass": gyrocompass}.get(reference.yaw_source)
 
     def aligned(mag: MagStream, lag_s: float) -> CompassSamples:
         return align(log, mag, max_gap_s=settings.max_gap_s, position=settings.position,
                      decimal_year=settings.decimal_year, field_model=settings.field_model,
-                     yaw_track=track, lag_s=lag_s, sparse=True)
+                     yaw_track=track, lag_s=lag_s, sparse=True, field=sample_field)
 
     def lagged(mag: MagStream) -> CompassSamples:
         if settings.lag_s is not None:
@@ -490,9 +524,10 @@ def calibrate(log: LogData, settings: Settings = Settings(),
     left_out = [f"left out: {o}" for o in outcomes if not isinstance(o, CompassSamples)]
     if not samples:  # nothing to calibrate: the first reason is the answer
         raise next(o for o in outcomes if not isinstance(o, CompassSamples))
-    year = settings.decimal_year if settings.decimal_year is not None else geomag.decimal_year(
-        float(np.median(samples[0].t_s)) + log.unix_offset_s)
-    cal = calibrate_samples(samples, params, settings, year, reference)
+    year = sample_field.decimal_year if sample_field is not None else \
+        settings.decimal_year if settings.decimal_year is not None else geomag.decimal_year(
+            float(np.median(samples[0].t_s)) + log.unix_offset_s)
+    cal = calibrate_samples(samples, params, settings, year, reference, sample_field)
     said = ([quality.describe_stray(found, stray)] if stray else []) + (
         [quality.describe_missing(missing)] if missing else []) + left_out + [
         quality.describe_firmware(s.index, era) for s in samples

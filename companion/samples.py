@@ -274,6 +274,20 @@ def position_at(gps: GpsStream, t: Array, boot: NDArray[np.int64],
     return np.stack([np.interp(keys, keys_src[order], vals[order, k]) for k in range(3)], 1)
 
 
+def chart_missing(log: LogData, position: tuple[float, float] | None,
+                  decimal_year: float | None) -> str | None:
+    """Why the chart's field cannot be had for this log: "no position" (no usable GPS fix, no
+    other position in the log, none given: :func:`position_at` would raise :class:`NoPosition`)
+    or "no date" (no clock, none given: :class:`NoDate`); None when it can."""
+    if position is None and log.position is None:
+        fix, glitch = gps_fixes(log.gps)
+        if not (fix & ~glitch).any():
+            return "no position"
+    if decimal_year is None and not np.isfinite(log.unix_offset_s):
+        return "no date"
+    return None
+
+
 @dataclass(frozen=True)
 class ParamTimeline:
     """The parameters in effect at any (boot, t) of a log."""
@@ -360,11 +374,14 @@ class YawTrack:
 def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
           lag_s: float = 0.0, position: tuple[float, float] | None = None,
           decimal_year: float | None = None, field_model: str = "wmm",
-          yaw_track: YawTrack | None = None, sparse: bool = False) -> CompassSamples:
+          yaw_track: YawTrack | None = None, sparse: bool = False,
+          field: geomag.EarthField | None = None) -> CompassSamples:
     """Aligned, corrected-for-the-vehicle samples of one compass of a log; the yaw comes from
     ``yaw_track`` when one is given (roll and pitch always from the attitude). ``sparse``: align
     across the gaps of a sparse attitude stream where the interpolation is good enough
-    (:data:`ALIGN_MAX_ERROR_DEG`; replay of a whole log, not the live collector's chunks)."""
+    (:data:`ALIGN_MAX_ERROR_DEG`; replay of a whole log, not the live collector's chunks).
+    ``field``: one field for every sample instead of the chart's at the positions (where
+    :func:`chart_missing`), the positions then NaN."""
     a = log.attitude
     aq = attitude_quality(a)
     mq = quality.mag_quality(mag.t_s, mag.boot, mag.field_mG, aq, a.t_s, a.boot)
@@ -387,12 +404,17 @@ def align(log: LogData, mag: MagStream, *, max_gap_s: float = DEFAULT_MAX_GAP_S,
     timeline = ParamTimeline.from_log(log, lambda name: _compass_param(name, mag.index))
     sub = MagStream(mag.index, mag.message, t, boot, mag.field_mG[keep])
     raw = undo_correction(sub, timeline)
-    pos = position_at(log.gps, t, boot, position, log.position)
-    if decimal_year is None:
-        if not np.isfinite(log.unix_offset_s):
-            raise NoDate()
-        decimal_year = geomag.decimal_year(float(np.median(t)) + log.unix_offset_s)
-    field_ned = geomag.field_ned_mG(pos[:, 0], pos[:, 1], pos[:, 2], decimal_year, field_model)
+    if field is not None:  # no chart here: the field-free solve's (geomag.estimated_field)
+        pos = np.full((len(t), 3), np.nan)
+        field_ned = np.tile(field.ned_mG, (len(t), 1))
+    else:
+        pos = position_at(log.gps, t, boot, position, log.position)
+        if decimal_year is None:
+            if not np.isfinite(log.unix_offset_s):
+                raise NoDate()
+            decimal_year = geomag.decimal_year(float(np.median(t)) + log.unix_offset_s)
+        field_ned = geomag.field_ned_mG(pos[:, 0], pos[:, 1], pos[:, 2], decimal_year,
+                                        field_model)
     return CompassSamples(mag.index, mag.message, t, boot, mag.field_mG[keep], raw,
                           att[keep, 0], att[keep, 1], att[keep, 2], pos[:, 0], pos[:, 1],
                           field_ned, rejected, quality=replace(

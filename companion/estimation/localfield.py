@@ -53,6 +53,9 @@ ITERATIONS = 12  # Gauss-Newton passes at most (three or four suffice)
 CONVERGED = 0.1  # a step of the anomalies under this fraction of their σ ends the passes
 # (Gauss-Newton converges quadratically: the next would be far below the noise)
 JOINT_SAMPLES = 40_000  # the passes run on at most this many samples, then one on all
+# with no chart at all (no position or no date: the field-free solve) an anomaly is an unknown
+# about the samples' own estimate (estimation/fieldfree.py), under this broad prior
+FREE_PRIOR_SIGMA = np.array([np.pi, np.radians(20.0), 0.5])  # rad, rad, fraction
 
 
 @dataclass(frozen=True)

@@ -49,8 +49,9 @@ from companion import frames
 from companion.estimation import uncertainty
 from companion.estimation.fit import (MAD_TO_SIGMA, FitError, PoissonFit, Prior,
                                       stable_inverse)
-from companion.estimation.localfield import (ANOMALY_PRIOR_SIGMA, ANOMALY_TERMS, SCALE_PINNED,
-                                             JointFit, anomaly_result, unseen_anomalies)
+from companion.estimation.localfield import (ANOMALY_PRIOR_SIGMA, ANOMALY_TERMS,
+                                             FREE_PRIOR_SIGMA, SCALE_PINNED, JointFit,
+                                             anomaly_result, unseen_anomalies)
 from companion.model import PoissonModel
 
 Array = NDArray[np.float64]
@@ -353,13 +354,16 @@ def fit_yaw_free_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayL
                        estimate: tuple[str, ...] = (), known_scale: bool = False,
                        chart_sigma: ArrayLike | None = None,
                        not_estimated: tuple[tuple[str, str], ...] = (),
-                       motion: uncertainty.Motion | None = None) -> JointFit:
+                       motion: uncertainty.Motion | None = None,
+                       free: tuple[str, ...] = ()) -> JointFit:
     """:func:`fit_yaw_free` with the local field's inclination and intensity anomalies
     ``estimate`` (names of ANOMALY_TERMS, declination excluded: no heading shows it) solved
     together; what the motion does not fix better than the chart is dropped (as
     :func:`localfield.fit_joint`). ``motion``: the samples' times and the reference's errors;
     with it the covariances are the honest ones (uncertainty.py; roll and pitch errors only:
-    no heading is used)."""
+    no heading is used). ``free``: those of ``estimate`` that no chart gives (the field-free
+    solve's, about the samples' own estimate): under the broad FREE_PRIOR_SIGMA and never
+    dropped, so that the covariance counts them as the unknowns they are."""
     if "declination" in estimate:
         raise ValueError("the yaw-free solve cannot see the declination")
     raw = np.asarray(raw_mG, dtype=float)
@@ -394,7 +398,9 @@ def fit_yaw_free_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayL
     p = np.concatenate([g0.ravel(), m0, np.zeros(len(estimate))])
     while True:
         cols = [ANOMALY_TERMS.index(name) for name in estimate]
-        p_sd = np.concatenate([sd12, ANOMALY_PRIOR_SIGMA[cols]])
+        a_sd = np.array([(FREE_PRIOR_SIGMA if n in free else ANOMALY_PRIOR_SIGMA)[c]
+                         for n, c in zip(estimate, cols)])
+        p_sd = np.concatenate([sd12, a_sd])
         beliefs = _Beliefs(np.concatenate([mean12, np.zeros(len(cols))]),
                            1.0 / (p_sd * np.sqrt(thin)),  # against the thinned data, fairly
                            trace_w, trace_mean)
@@ -414,13 +420,14 @@ def fit_yaw_free_joint(raw_mG: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayL
         cov_p = stable_inverse(info)
         fair = None if motion is None else _honest(
             motion, idx, keep, p, samples, cols, scale, sig, thin, info, 1.0 / p_sd ** 2,
-            np.concatenate([_spread12(prior, sd12), ANOMALY_PRIOR_SIGMA[cols]]))
+            np.concatenate([_spread12(prior, sd12), a_sd]))
         anomaly_cov = cov_p if fair is None else fair.anomaly_covariance
         if fair is not None:
             cov_p = fair.covariance
         alpha, sigma = np.zeros(3), np.full(3, np.nan)
         alpha[cols], sigma[cols] = p[12:], np.sqrt(np.diag(anomaly_cov)[12:])
-        unseen = unseen_anomalies(estimate, alpha, sigma, chart_sigma)
+        unseen = {n: why for n, why in unseen_anomalies(estimate, alpha, sigma, chart_sigma
+                                                        ).items() if n not in free}
         if not unseen:
             break
         # the chart for those, and the rest again from here

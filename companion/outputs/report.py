@@ -204,6 +204,7 @@ def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
             "down_nT": _num(ef.down_nT, 1), "declination_deg": _num(ef.declination_deg, 3),
             "inclination_deg": _num(ef.inclination_deg, 3), "lat_deg": _num(ef.lat_deg, 5),
             "lon_deg": _num(ef.lon_deg, 5), "decimal_year": _num(ef.decimal_year, 4),
+            "estimated": ef.estimated,  # from the samples: no position or date for a chart
         },
         "reference": {"yaw_source": cal.reference.yaw_source, "circular": cal.reference.circular,
                       "ek3_src1_yaw": cal.reference.ek3_src1_yaw, "reason": cal.reference.reason},
@@ -243,7 +244,9 @@ def deviation_text(cal: Calibration) -> str:
     ef = cal.earth_field
     buf.write(f"Deviation card (δ = magnetic − compass heading, degrees, level ship)\n"
               f"Earth field {ef.chart}: H {ef.horizontal_nT:.0f} nT, Z {ef.down_nT:.0f} nT,"
-              f" declination {ef.declination_deg:+.2f}°, inclination {ef.inclination_deg:.2f}°\n")
+              f" declination {_fmt(ef.declination_deg).strip()}°"
+              f"{' (unknown: ' + ef.chart + ')' if ef.estimated else ''}, inclination "
+              f"{ef.inclination_deg:.2f}°\n")
     if cal.reference.circular:
         buf.write("WARNING: circular reference (" + cal.reference.reason + ")\n")
     for r in cal.compasses:
@@ -532,7 +535,10 @@ def local_field_line(cal: Calibration) -> str:
 def summary(cal: Calibration, paths: dict[str, Path] | None = None) -> str:
     lines = []
     ef = cal.earth_field
-    lines.append(f"Earth field ({ef.chart}, {ef.lat_deg:.3f}, {ef.lon_deg:.3f}, "
+    lines.append(f"Earth field (field: {ef.chart}): H {ef.horizontal_nT:.0f} nT, Z "
+                 f"{ef.down_nT:.0f} nT, declination unknown (magnetic heading only)"
+                 if ef.estimated else
+                 f"Earth field ({ef.chart}, {ef.lat_deg:.3f}, {ef.lon_deg:.3f}, "
                  f"{ef.decimal_year:.2f}): H {ef.horizontal_nT:.0f} nT, Z {ef.down_nT:.0f} nT, "
                  f"declination {ef.declination_deg:+.2f}°")
     lines.append(f"Reference yaw: {cal.reference.yaw_source} ({cal.reference.reason})")
@@ -568,7 +574,9 @@ def summary(cal: Calibration, paths: dict[str, Path] | None = None) -> str:
                      f"{mf['inclination_deg']:.2f}°" + (
                          f", declination {mf['declination_deg']:+.2f}°"
                          if mf["declination_deg"] is not None else "")
-                     + f"; true heading error {r.true_heading_error_deg:.3f}° predicted")
+                     + (f"; true heading error {r.true_heading_error_deg:.3f}° predicted"
+                        if math.isfinite(r.true_heading_error_deg) else
+                        "; true heading unknown (no declination)"))
         if r.vehicle is not None:
             lines.append(vehicle_line(r))
         if r.status_reason:
