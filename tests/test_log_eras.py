@@ -148,15 +148,21 @@ def test_the_fixed_025_s_gap_would_have_left_nothing(session, tmp_path):
     assert s.rejected["attitude_gap"] >= 0.5 * len(log.mags[0].t_s)
 
 
-def test_no_gps_is_exit_3_and_position_overrides(session, tmp_path, capsys):
+def test_no_gps_is_field_free_and_position_overrides(session, tmp_path, capsys):
+    """No position: the field-free solve (tests/test_fieldfree.py scores it), which the
+    position given overrides; a heading reference asked for by name still needs it."""
     d, tlog, truth = session
     blind = tmp_path / "no-gps.tlog"
     thin_tlog(tlog, blind, drop={GPS_RAW_INT_ID, GLOBAL_POSITION_INT_ID})
     assert read_log(blind).position is None
-    assert replay(blind, tmp_path / "a") == 3
+    assert replay(blind, tmp_path / "a") in (0, 3)
+    assert calibration(tmp_path / "a")["earth_field"]["model"] == \
+        "estimated from the samples, no position"
+    assert replay(blind, tmp_path / "r", "--reference", "attitude") == 3
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no position" in err and "--position LAT,LON" in err
     assert replay(blind, tmp_path / "b", "--position", POSITION) == 0
+    assert calibration(tmp_path / "b")["earth_field"]["estimated"] is False
     cal = calibration(tmp_path / "b")
     assert cal["earth_field"]["lat_deg"] == pytest.approx(56.5, abs=0.02)
     for index, value in after_rms(truth, tmp_path / "b").items():
@@ -241,13 +247,19 @@ def test_too_few_samples_is_exit_3_naming_the_compass(session, tmp_path, capsys)
     assert "samples" in err and "turn through" in err
 
 
-def test_no_clock_is_exit_3_asking_for_the_date(session, tmp_path, capsys):
-    """A .bin without GPS has no clock (DataFlash keeps the date in the GPS records only)."""
+def test_no_clock_is_field_free_or_asks_for_the_date(session, tmp_path, capsys):
+    """A .bin without GPS has no clock (DataFlash keeps the date in the GPS records only): no
+    chart without a date, so the field-free solve, said so; a heading reference asked for by
+    name needs the chart, and is exit 3 asking for the date."""
     d, tlog, _ = session
     path = tmp_path / "no-clock.bin"
     write_like(read_log(tlog), path, gps=False, origin=(56.5, 3.0))
     assert np.isnan(read_log(path).unix_offset_s)
-    assert replay(path, tmp_path / "o") == 3
+    assert replay(path, tmp_path / "o") in (0, 3)
+    cal = calibration(tmp_path / "o")
+    assert cal["earth_field"]["model"] == "estimated from the samples, no date"
+    assert any("--date YYYY-MM-DD" in w for w in cal["warnings"])
+    assert replay(path, tmp_path / "r", "--reference", "attitude") == 3
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "no date" in err and "--date YYYY-MM-DD" in err
 

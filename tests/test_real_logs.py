@@ -53,3 +53,13 @@ def test_exit_3_names_what_is_missing(results):
              and not (r.motion_named or "--position" in r.why or "--date" in r.why
                       or "cannot be written" in r.why)]
     assert not vague
+
+
+def test_most_usable_logs_calibrate_or_name_the_motion(results):
+    """Issue 13's bar: of the logs with magnetometer and attitude data, at least 90 % end in
+    exit 0 or in exit 3 naming the motion missing (no position is no longer a reason: the
+    field-free solve; 23/23 in benchmarks/real_logs_results.md)."""
+    usable = [r for r in results if r.usable]
+    good = [r for r in usable if r.good]
+    assert usable and len(good) >= 0.9 * len(usable), [
+        (r.path, r.exit_code, r.why) for r in usable if not r.good]
