@@ -172,8 +172,8 @@ def without_chart(reference: Reference, why: str) -> Reference:
     if reference.requested not in ("auto", "none"):
         raise insufficient.NoPosition() if why == "no position" else insufficient.NoDate()
     if reference.yaw_source == "none":
-        return replace(reference, reason=f"{reference.reason}; {why}: the field is estimated "
-                       "from the samples")
+        return replace(reference, reason=reference.reason.replace(
+            "the World Magnetic Model", f"the field the samples show ({why})"))
     return Reference("none", False, reference.ek3_src1_yaw, f"yaw-free solve: {why}, so the "
                      f"field is estimated from the samples and the {reference.yaw_source} "
                      "heading (true, against a declination not known here) is not used",
@@ -243,6 +243,9 @@ def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,
     else:  # field-free: the intensity too, about the samples' own at the current gain
         estimate, why = estimable_anomalies(reference.measured, reference.circular,
                                             settings.known_scale or field_free)
+    if field_free:
+        why = tuple((n, "unknown: no chart and no true-heading reference (magnetic heading "
+                     "only)") if n == "declination" else (n, w) for n, w in why)
     anomaly = FieldAnomaly(not_estimated=why)
     chart_sigma = None if chart is None or field_free else np.array([
         np.radians(chart.declination_sigma_deg), np.radians(chart.inclination_sigma_deg),

@@ -1,7 +1,8 @@
 """Every kind of log people have (issue 13), against the simulator's truth: DataFlash of the
 TimeUS era (ArduPilot 3.3 and later) and of the TimeMS era (before), binary and text dumps, a
 telemetry log with its attitude at 1 Hz, logs without GPS; the field model of the log's date and
-``--date``; exit 3 (not 2) for a usable log that lacks motion, a position or a date.
+``--date``; exit 3 (not 2) for a usable log that lacks motion; the field-free solve for one
+without a position or a date (scored in tests/test_fieldfree.py).
 
 One simulator session (moderate_turn, a full turn in a moderate sea, 20 Hz, with its truth) is
 written in each format by tests/helpers; each must calibrate within the same 0.05° of the truth

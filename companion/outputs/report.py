@@ -200,7 +200,10 @@ def calibration_json(cal: Calibration, source: str) -> dict[str, Any]:
         "status": cal.status,
         "earth_field": {
             "model": ef.chart,
-            "north_nT": _num(ef.north_nT, 1), "east_nT": _num(ef.east_nT, 1),
+            # estimated from the samples: north and east unknown (no declination)
+            "north_nT": None if ef.estimated else _num(ef.north_nT, 1),
+            "east_nT": None if ef.estimated else _num(ef.east_nT, 1),
+            "horizontal_nT": _num(ef.horizontal_nT, 1),
             "down_nT": _num(ef.down_nT, 1), "declination_deg": _num(ef.declination_deg, 3),
             "inclination_deg": _num(ef.inclination_deg, 3), "lat_deg": _num(ef.lat_deg, 5),
             "lon_deg": _num(ef.lon_deg, 5), "decimal_year": _num(ef.decimal_year, 4),
@@ -244,9 +247,9 @@ def deviation_text(cal: Calibration) -> str:
     ef = cal.earth_field
     buf.write(f"Deviation card (δ = magnetic − compass heading, degrees, level ship)\n"
               f"Earth field {ef.chart}: H {ef.horizontal_nT:.0f} nT, Z {ef.down_nT:.0f} nT,"
-              f" declination {_fmt(ef.declination_deg).strip()}°"
-              f"{' (unknown: ' + ef.chart + ')' if ef.estimated else ''}, inclination "
-              f"{ef.inclination_deg:.2f}°\n")
+              + (" declination unknown (magnetic heading only)" if ef.estimated else
+                 f" declination {ef.declination_deg:+.2f}°")
+              + f", inclination {ef.inclination_deg:.2f}°\n")
     if cal.reference.circular:
         buf.write("WARNING: circular reference (" + cal.reference.reason + ")\n")
     for r in cal.compasses:
@@ -523,7 +526,8 @@ def local_field_line(cal: Calibration) -> str:
         if name in a.estimated:
             parts.append(f"{name} {fmt.format(getattr(a, f'{name}_{unit}'))} ± "
                          f"{fmt.format(getattr(a, f'{name}_sigma_{unit}')).lstrip('+')}")
-    line = "Local field vs chart: " + (", ".join(parts) if parts else "chart kept")
+    line = ("Field vs the samples' own (no chart): " if cal.earth_field.estimated else
+            "Local field vs chart: ") + (", ".join(parts) if parts else "chart kept")
     why: dict[str, list[str]] = {}
     for name, reason in a.not_estimated:
         why.setdefault(reason, []).append(name)
