@@ -286,8 +286,6 @@ class Service:
 
     def publish(self, h: Heading, now: float | None = None) -> None:
         self._headings[h.index] = h
-        if self.web is not None:
-            self.web.heading(h)
         now = time.monotonic() if now is None else now
         if now - self._last_nvf.get(h.index, 0.0) >= 1.0 / self.cfg.nvf_hz:
             self._last_nvf[h.index] = now
@@ -435,13 +433,19 @@ class Service:
         return self.cfg.state_dir / "backups" if self.cfg.state_dir is not None \
             else Path("backups")
 
+    def push_set(self, cal: Calibration) -> tuple[dict[str, float], list[str]]:
+        """What a push of ``cal`` writes (compass by compass by the vehicle's figure, and the
+        vehicle-wide part asked for) and why each compass left is left."""
+        wanted, left = push_selection(cal.compasses, self.cfg.push_limit_deg)
+        if cal.vehicle is not None:
+            wanted.update(cal.vehicle.written)  # --set-primary, --write-declination
+        return wanted, left
+
     async def do_push(self, cal: Calibration) -> None:
         from companion.push import push
 
         self.set_state(State.PUSHING)
-        wanted, left = push_selection(cal.compasses, self.cfg.push_limit_deg)
-        if cal.vehicle is not None:
-            wanted.update(cal.vehicle.written)  # --set-primary, --write-declination
+        wanted, left = self.push_set(cal)
         for why in left:
             self.say(f"push leaves {why}")
         result = await push(self.link, wanted, backup_dir=self.push_dir(),
@@ -559,7 +563,7 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None) -> RunResult:
             token = cfg.http_token or new_token()
             svc.web = await stack.enter_async_context(WebOutput(
                 cfg.http, token=token, endpoint=cfg.endpoint, collector=svc.collector,
-                link=link, push=svc.do_push))
+                link=link, push=svc.do_push, selection=svc.push_set))
             print(f"companion: web page on {svc.web.url}" + (
                 "" if cfg.http_token else f" (push token {token})"), flush=True)
         if cfg.panel and sys.stdout.isatty():

@@ -35,6 +35,10 @@ TOKEN = "t0ken-for-the-test"
 WAIT_S = 40.0  # generous: a loaded 2-core machine
 ROOT = Path(__file__).resolve().parents[1]
 SPEEDUP, RATE_HZ = 10.0, 10.0  # simulated s per wall s; streams asked for (light on 2 cores)
+# the page's push is tested as soon as a calibration is READY (the vehicle's predicted error of
+# each compass within --max-predicted-error-deg, 1°): the push limit is that, not the default
+# 0.1°, which moderate_turn's compasses reach only after many minutes of sailing
+PUSH_LIMIT_DEG = 1.0
 
 
 def free_port() -> int:
@@ -158,6 +162,14 @@ def text(driver, css: str) -> str:
         "const e = document.querySelector(arguments[0]); return e ? e.textContent : ''", css)
 
 
+def degrees(driver, css: str) -> float | None:
+    """The number of degrees the element shows (None: '—' or nothing yet)."""
+    try:
+        return float(text(driver, css).rstrip("°"))
+    except ValueError:
+        return None
+
+
 def count(driver, css: str) -> int:
     return driver.execute_script("return document.querySelectorAll(arguments[0]).length", css)
 
@@ -179,7 +191,7 @@ def live(tmp_path_factory):
     cfg = tmp / "companion.toml"
     cfg.write_text(f'[run]\nconnect = "tcp:127.0.0.1:{sim_port}"\nhttp = "{http_port}"\n'
                    f'http-token = "the config file\'s, overridden"\nsolve-period-s = 1\n'
-                   f'rate-hz = {RATE_HZ}\n'
+                   f'rate-hz = {RATE_HZ}\npush-limit-deg = {PUSH_LIMIT_DEG}\n'
                    f'backup-dir = "{tmp / "backups"}"\n')
     run = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg),
                             "--http-token", TOKEN], cwd=ROOT, env=env,
@@ -246,7 +258,16 @@ def test_live_page_fills_and_changes_without_reload(browser, live, tmp_path):
     assert "of 108 cells have samples" in cells and int(cells.split()[2]) > 0
     assert count(browser, "#residual-1 svg path")
     assert count(browser, "#params-1 tr[data-key='COMPASS_OFS_X']")
-    assert float(text(browser, "#compasses tr[data-key='1'] .pred").rstrip("°")) < 1.0
+    # the heading of compass 1 calibrated: its predicted errors (the companion's, the vehicle's
+    # after a push) fill in once a heading under the calibration is shown
+    row = "#compasses tr[data-key='1']"
+    wait(browser, lambda d: degrees(d, f"{row} .pred") is not None
+         and degrees(d, f"{row} .vpred") is not None, "the predicted errors of compass 1")
+    predicted_deg = degrees(browser, f"{row} .pred")
+    assert 0.0 < predicted_deg < 1.0 and 0.0 < degrees(browser, f"{row} .vpred") < 1.0
+    reason = text(browser, f"{row} .reason")
+    assert text(browser, f"{row} .status") == "ok" and reason.startswith("predicted "), reason
+    assert abs(float(reason.split()[1].rstrip("°")) - predicted_deg) < 0.0015, reason
     # nothing came from anywhere but this server
     names = browser.execute_script(
         "return performance.getEntriesByType('resource').map(e => e.name)")
@@ -254,7 +275,6 @@ def test_live_page_fills_and_changes_without_reload(browser, live, tmp_path):
     shot(browser, tmp_path, "live-page.png")
 
 
-@pytest.mark.xfail(strict=False, reason="failed in the clean-clone run: the page's push did not verify within 120 s; not yet diagnosed")
 def test_push_refused_while_armed_and_with_a_wrong_token_verified_disarmed(browser, live,
                                                                            tmp_path):
     from selenium.webdriver.common.by import By
@@ -307,13 +327,13 @@ def _alert(driver) -> bool:
         return False
 
 
-@pytest.mark.xfail(strict=False, reason="failed in the clean-clone run: with the honest prediction its short replay exits 3; the log must be longer")
 def test_report_opens_offline_with_the_figures_of_calibration_json(browser, tmp_path):
     from companion import cli
     from sitl.server import generate_tlog
 
     tlog, out = tmp_path / "mt.tlog", tmp_path / "out"
-    generate_tlog("moderate_turn", tlog, 240.0, seed=1)
+    # 180 s straight, then 300 s of the turn (240° of headings): ok under the honest prediction
+    generate_tlog("moderate_turn", tlog, 480.0, seed=1)
     assert cli.main(["replay", str(tlog), "--out", str(out), "-q"]) == 0
     page = out / "report.html"
     assert page.exists()

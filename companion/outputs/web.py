@@ -1,9 +1,10 @@
 """The companion's web page: served live beside the autopilot, or written as one report file.
 
 Live (``companion run --http HOST:PORT``): an output beside MQTT and NMEA, fed by the service
-the same way (:meth:`WebOutput.status` on every change of state, :meth:`WebOutput.heading` with
-every compensated heading, :meth:`WebOutput.calibration` after every solve) and reading the
-link's counters and the collector's samples itself. An aiohttp server on the event loop:
+the same way (:meth:`WebOutput.status` on every change of state, :meth:`WebOutput.calibration`
+after every solve) and reading the link's counters, the collector's samples and its headings
+itself (each ``live`` document takes the headings at the latest samples under the calibration
+in use then, so a heading, its predicted error and the state always agree). An aiohttp server on the event loop:
 
 =========================  =======================================================================
 ``GET /``                  the page (``page.html``: HTML, CSS, JS and SVG inline; nothing fetched
@@ -16,8 +17,9 @@ link's counters and the collector's samples itself. An aiohttp server on the eve
 ``POST /api/push``         ``{"token": ..., "confirm": true}``: push the calibration's parameters
                            (companion.push: backup, verify, roll back). 403 on a wrong token;
                            409 while the vehicle is armed, without a calibration that is ok, from
-                           a circular reference, or while another push runs (a solve running
-                           is waited for)
+                           a circular reference, with nothing to write (every compass kept or
+                           above the push limit: the service's selection), or while another
+                           push runs (a solve running is waited for)
 =========================  =======================================================================
 
 Nothing is computed while no browser is connected; with one, a ``live`` document costs a
@@ -48,7 +50,7 @@ from typing import Any, Self
 import numpy as np
 from aiohttp import web
 
-from companion.live import Collector, Heading, State
+from companion.live import MAG_MESSAGES, Collector, State
 from companion.outputs import views
 from companion.outputs.mqtt import encode
 
@@ -140,21 +142,26 @@ def write_report_page(out_dir: Path, series: dict[int, views.Series] | None = No
 
 class WebOutput:
     """The live page (see the module docstring). ``push`` is called with the calibration when
-    a push from the page is allowed; it returns once the push ended (the state says how)."""
+    a push from the page is allowed; it returns once the push ended (the state says how).
+    ``selection`` says what that push would write of a calibration and why the rest is left
+    (the service's :meth:`~companion.service.Service.push_set`); without one, every parameter
+    of the calibration counts."""
 
     def __init__(self, bind: str, *, token: str, endpoint: str, collector: Collector, link: Any,
-                 push: Callable[[Any], Awaitable[None]], tick_s: float = 0.5) -> None:
+                 push: Callable[[Any], Awaitable[None]],
+                 selection: Callable[[Any], tuple[dict[str, float], list[str]]] | None = None,
+                 tick_s: float = 0.5) -> None:
         self.host, self.port = parse_bind(bind)
         self._token = token
         self.endpoint = endpoint
         self.collector = collector
         self.link = link
         self._push = push
+        self._selection = selection
         self.tick_s = tick_s
         self.history: deque[dict[str, Any]] = deque(maxlen=HISTORY)
         self.history.append({"time": time.time(), "state": collector.state.value, "why": ""})
         self.push_status: str | None = None
-        self._headings: dict[int, Heading] = {}
         self._clients: set[asyncio.Queue[bytes | None]] = set()
         self._events: dict[str, bytes] = {}  # kind -> latest event, for a browser that joins
         self._cal: Any = None
@@ -172,9 +179,6 @@ class WebOutput:
     def status(self, state: str, why: str = "") -> None:
         self.history.append({"time": time.time(), "state": state, "why": why})
 
-    def heading(self, h: Heading) -> None:
-        self._headings[h.index] = h
-
     def calibration(self, cal: Any) -> None:
         self._cal = cal
 
@@ -191,28 +195,39 @@ class WebOutput:
             self._counted = (now, counts)
         return self._rates
 
-    def push_allowed(self) -> tuple[bool, str]:
+    def _push_set(self, cal: Any) -> tuple[dict[str, float], list[str]]:
+        if self._selection is not None:
+            return self._selection(cal)
+        return {k: v for r in cal.compasses for k, v in r.solution.params.items()}, []
+
+    def push_allowed(self) -> tuple[bool, str, int]:
+        """Whether a push from the page may go now, why not (or what it leaves), and how many
+        parameters it would write."""
         c, cal = self.collector, self.collector.calibration
         if self._pushing or c.state == State.PUSHING:
-            return False, "a push is in progress"
+            return False, "a push is in progress", 0
         if cal is None or cal.status != "ok":
-            return False, "no calibration good enough to push yet"
+            return False, "no calibration good enough to push yet", 0
         if cal.reference.circular:
-            return False, "the reference heading is the compass's own (circular): not pushed"
+            return False, "the reference heading is the compass's own (circular): not pushed", 0
+        wanted, left = self._push_set(cal)
+        if not wanted:
+            return False, "nothing to push: " + "; ".join(left), 0
         if self.link.armed is not False:
             return False, ("the vehicle is armed: read-only" if self.link.armed
-                           else "no heartbeat from the vehicle yet")
+                           else "no heartbeat from the vehicle yet"), len(wanted)
         if c.state not in PUSHABLE_STATES:
-            return False, f"not while {c.state.value}"
-        return True, ""
+            return False, f"not while {c.state.value}", len(wanted)
+        return True, "; ".join(f"the push leaves {why}" for why in left), len(wanted)
 
     def live(self) -> dict[str, Any]:
         c, link = self.collector, self.link
         cal = c.calibration
         results = {r.index: r for r in cal.compasses} if cal is not None else {}
         rows = []
-        for index in sorted(set(c.reservoirs) | set(self._headings) | set(c.unusable)):
-            h, r = self._headings.get(index), results.get(index)
+        headings = {i: h for i in MAG_MESSAGES.values() if (h := c.heading(i)) is not None}
+        for index in sorted(set(c.reservoirs) | set(headings) | set(c.unusable)):
+            h, r = headings.get(index), results.get(index)
             if index in c.unusable:
                 status, reason = "left out", ", ".join(c.unusable[index]) + " not read"
             elif r is None:
@@ -231,7 +246,7 @@ class WebOutput:
                          "predicted_error_deg": h.predicted_error_deg if h else None,
                          "calibrated": h.calibrated if h else False})
         s = link.stats
-        allowed, why = self.push_allowed()
+        allowed, why, count = self.push_allowed()
         ref = c.reference
         return {
             "mode": "live", "time": time.time(), "endpoint": self.endpoint,
@@ -247,7 +262,7 @@ class WebOutput:
                                                    "circular": ref.circular, "reason": ref.reason},
             "compasses": rows,
             "push": {"allowed": allowed, "why": why, "status": self.push_status,
-                     "count": sum(len(r.solution.params) for r in cal.compasses) if cal else 0},
+                     "count": count},
         }
 
     def _calibration_event(self, cal: Any, params: dict[str, float]) -> bytes:
@@ -341,13 +356,13 @@ class WebOutput:
             return _answer(403, "refused", "wrong token")
         if body.get("confirm") is not True:
             return _answer(400, "refused", "not confirmed")
-        allowed, why = self.push_allowed()
+        allowed, why, _ = self.push_allowed()
         if allowed and self.collector.state == State.SOLVING:  # the solve ends first
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(SOLVE_WAIT_S):
                     while self.collector.state == State.SOLVING:
                         await asyncio.sleep(0.05)
-            allowed, why = self.push_allowed()
+            allowed, why, _ = self.push_allowed()
             if allowed and self.collector.state == State.SOLVING:
                 allowed, why = False, "a solve is still running: try again"
         if not allowed:
