@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import shutil
 import socket
@@ -34,7 +35,7 @@ SHOTS = Path(os.environ.get("COMPANION_SCREENSHOTS", "")) \
 TOKEN = "t0ken-for-the-test"
 WAIT_S = 40.0  # generous: a loaded 2-core machine
 ROOT = Path(__file__).resolve().parents[1]
-SPEEDUP, RATE_HZ = 10.0, 10.0  # simulated s per wall s; streams asked for (light on 2 cores)
+SPEEDUP, RATE_HZ = 20.0, 10.0  # simulated s per wall s; streams asked for (light on 2 cores)
 # the page's push is tested as soon as a calibration is READY (the vehicle's predicted error of
 # each compass within --max-predicted-error-deg, 1°): the push limit is that, not the default
 # 0.1°, which moderate_turn's compasses reach only after many minutes of sailing
@@ -107,6 +108,54 @@ def test_coverage_counts_and_words():
     assert "no pitch bow down beyond 1°" in cov["missing"]
     assert "no pitch bow up beyond 1°" in cov["missing"]
     assert not any("heel" in m for m in cov["missing"])
+
+
+def test_live_rows_agree_with_the_calibration_in_use_at_once():
+    """Each live document takes the headings at the latest samples under the calibration in use
+    then: right after a solve is accepted, before any new message, compass 1's predicted error
+    is the calibration's (it was the last published heading's, from before: '—' beside READY).
+    A push with nothing to write is not offered, and says why."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    import sitl
+    from companion.link.mavlink import MavlinkLink
+    from companion.live import Collector
+    from companion.pipeline import Settings
+    from companion.vehicle_params import push_selection
+    from sitl.server import request_logging_rates
+
+    sim = sitl.Simulator(sitl.load_scenario("moderate_turn"), seed=1)
+    collector = Collector(Settings(), source=(1, 1))
+    collector.set_params(sim.params.snapshot())
+    page = web.WebOutput("0", token=TOKEN, endpoint="sim", collector=collector,
+                         link=MavlinkLink("tcp:127.0.0.1:9"),  # never opened: no vehicle
+                         push=None, selection=lambda cal: push_selection(cal.compasses, 0.1))
+    request_logging_rates(sim, 10.0, 5.0)
+    parser = mavlink2.MAVLink(None)
+    while sim.elapsed_s < 360.0:  # 180 s straight, then 180 s of the turn
+        packets = sim.advance(5.0)
+        for (t_us, _), msg in zip(packets, parser.parse_buffer(b"".join(p for _, p in packets))):
+            msg._timestamp = t_us * 1e-6  # arrival, as the service stamps it
+            collector.take(msg)
+        collector.flush()
+    before = {r["index"]: r for r in page.live()["compasses"]}
+    assert set(before) == {1, 2} and before[1]["status"] == "collecting"
+    assert math.isnan(before[1]["predicted_error_deg"]) and not before[1]["calibrated"]
+    cal = collector.solve()  # accepted; no message taken since
+    assert cal.status == "ok"
+    doc = page.live()
+    for row in doc["compasses"]:
+        r = next(r for r in cal.compasses if r.index == row["index"])
+        expected_deg = r.observability.predicted_heading_error_deg
+        assert row["calibrated"] and row["status"] == "ok"
+        assert row["predicted_error_deg"] == pytest.approx(expected_deg, abs=1e-9)
+        assert row["heading_mag_deg"] == pytest.approx(
+            collector.heading(row["index"]).heading_mag_deg, abs=1e-9)
+        assert f"{expected_deg:.3f}°" in row["reason"]
+    push = doc["push"]
+    assert not push["allowed"] and push["count"] == 0
+    assert push["why"].startswith("nothing to push: compass 1: ")
+    assert "above the push limit 0.1°" in push["why"]
 
 
 # --- the browser -----------------------------------------------------------------------------
