@@ -207,9 +207,10 @@ def nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
 def line_plot_svg(series: list[tuple[str, np.ndarray, np.ndarray, str, int]], *, x_label: str,
                   y_label: str, title: str, x_ticks: list[float] | None = None,
                   x_range: tuple[float, float] | None = None, width: int = 600,
-                  height: int = 240) -> str:
-    """Series of (label, x, y, style, colour number) with style "line" or "points"."""
-    left, right, top, bottom = 52, 12, 24, 36
+                  height: int = 254) -> str:
+    """Series of (label, x, y, style, colour number) with style "line" or "points"; the legend
+    in a row between the title and the plot (never over the data)."""
+    left, right, top, bottom = 52, 12, 38, 36
     xs = [np.asarray(x, float) for _, x, _, _, _ in series]
     ys = [np.asarray(y, float) for _, _, y, _, _ in series]
     finite_x = np.concatenate([x[np.isfinite(x)] for x in xs] or [np.zeros(0)])
@@ -247,7 +248,8 @@ def line_plot_svg(series: list[tuple[str, np.ndarray, np.ndarray, str, int]], *,
                f'text-anchor="middle">{html.escape(x_label)}</text>'
                f'<text x="12" y="{top + ph / 2:.0f}" font-size="11" text-anchor="middle" '
                f'transform="rotate(-90 12 {top + ph / 2:.0f})">{html.escape(y_label)}</text>')
-    for k, ((label, _, _, style, c), x, y) in enumerate(zip(series, xs, ys)):
+    lx, ly = left, top - 6  # the legend's row
+    for (label, _, _, style, c), x, y in zip(series, xs, ys):
         colour = COLOURS[c % len(COLOURS)]
         ok = (np.isfinite(x) & np.isfinite(y)).tolist()
         sx, sy = px(x).round(1).tolist(), py(np.clip(y, y0, y1)).round(1).tolist()
@@ -262,13 +264,12 @@ def line_plot_svg(series: list[tuple[str, np.ndarray, np.ndarray, str, int]], *,
         else:
             out.extend(f'<circle cx="{a}" cy="{b}" r="2.2" fill="{colour}"/>'
                        for good, a, b in zip(ok, sx, sy) if good)
-        ly = top + 12 + 13 * k
-        mark = (f'<circle cx="{left + pw - 145}" cy="{ly - 4}" r="2.5" fill="{colour}"/>'
-                if style == "points" else f'<line x1="{left + pw - 151}" y1="{ly - 4}" '
-                f'x2="{left + pw - 139}" y2="{ly - 4}" stroke="{colour}" stroke-width="2"/>')
-        out.append(f'<rect x="{left + pw - 154}" y="{ly - 10}" width="150" height="13" '
-                   f'fill="#fff" fill-opacity="0.8"/>{mark}<text x="{left + pw - 136}" y="{ly}" '
-                   f'font-size="10">{html.escape(label)}</text>')
+        mark = (f'<circle cx="{lx + 6}" cy="{ly - 4}" r="2.5" fill="{colour}"/>'
+                if style == "points" else f'<line x1="{lx}" y1="{ly - 4}" x2="{lx + 12}" '
+                f'y2="{ly - 4}" stroke="{colour}" stroke-width="2"/>')
+        out.append(f'{mark}<text x="{lx + 16}" y="{ly}" font-size="10">'
+                   f'{html.escape(label)}</text>')
+        lx += 16 + 6 * len(label) + 14  # about 6 px a character at 10 px
     out.append("</svg>")
     return "".join(out)
 
