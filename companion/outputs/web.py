@@ -4,7 +4,8 @@ Live (``companion run --http HOST:PORT``): an output beside MQTT and NMEA, fed b
 the same way (:meth:`WebOutput.status` on every change of state, :meth:`WebOutput.calibration`
 after every solve) and reading the link's counters, the collector's samples and its headings
 itself (each ``live`` document takes the headings at the latest samples under the calibration
-in use then, so a heading, its predicted error and the state always agree). An aiohttp server on the event loop:
+in use then, so a heading, its predicted error and the state always agree). An aiohttp server
+on the event loop:
 
 =========================  =======================================================================
 ``GET /``                  the page (``page.html``: HTML, CSS, JS and SVG inline; nothing fetched
