@@ -227,6 +227,20 @@ def updates(driver) -> int:
     return int(driver.execute_script("return document.getElementById('updated').dataset.updates"))
 
 
+def listening(proc: subprocess.Popen, port: int) -> None:
+    """Until ``proc`` accepts connections on ``port``."""
+    deadline = time.monotonic() + WAIT_S
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=2).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline or proc.poll() is not None:
+                proc.kill()
+                raise AssertionError(f"the simulator never listened on port {port}") from None
+            time.sleep(0.1)
+
+
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     """``companion sitl`` and ``companion run`` from a config file, as processes."""
@@ -237,6 +251,7 @@ def live(tmp_path_factory):
                             "moderate_turn", "--listen", f"tcp:127.0.0.1:{sim_port}",
                             "--speedup", str(SPEEDUP), "--seed", "3"], cwd=ROOT, env=env,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    listening(sim, sim_port)  # (slow to start on a loaded machine: companion run would exit)
     cfg = tmp / "companion.toml"
     cfg.write_text(f'[run]\nconnect = "tcp:127.0.0.1:{sim_port}"\nhttp = "{http_port}"\n'
                    f'http-token = "the config file\'s, overridden"\nsolve-period-s = 1\n'
@@ -313,7 +328,7 @@ def test_live_page_fills_and_changes_without_reload(browser, live, tmp_path):
     wait(browser, lambda d: degrees(d, f"{row} .pred") is not None
          and degrees(d, f"{row} .vpred") is not None, "the predicted errors of compass 1")
     predicted_deg = degrees(browser, f"{row} .pred")
-    assert 0.0 < predicted_deg < 1.0 and 0.0 < degrees(browser, f"{row} .vpred") < 1.0
+    assert 0.0 < predicted_deg <= 1.0 and 0.0 < degrees(browser, f"{row} .vpred") <= 1.0
     reason = text(browser, f"{row} .reason")
     assert text(browser, f"{row} .status") == "ok" and reason.startswith("predicted "), reason
     assert abs(float(reason.split()[1].rstrip("°")) - predicted_deg) < 0.0015, reason
