@@ -396,8 +396,9 @@ def test_report_opens_offline_with_the_figures_of_calibration_json(browser, tmp_
     from sitl.server import generate_tlog
 
     tlog, out = tmp_path / "mt.tlog", tmp_path / "out"
-    # 180 s straight, then 300 s of the turn (240° of headings): ok under the honest prediction
-    generate_tlog("moderate_turn", tlog, 480.0, seed=1)
+    # 180 s straight, then 300 s of the turn (240° of headings) at 10 Hz: ok under the honest
+    # prediction (0.26°)
+    generate_tlog("moderate_turn", tlog, 480.0, seed=1, rate_hz=10.0)
     assert cli.main(["replay", str(tlog), "--out", str(out), "-q"]) == 0
     page = out / "report.html"
     assert page.exists()
