@@ -35,7 +35,9 @@ SHOTS = Path(os.environ.get("COMPANION_SCREENSHOTS", "")) \
 TOKEN = "t0ken-for-the-test"
 WAIT_S = 40.0  # generous: a loaded 2-core machine
 ROOT = Path(__file__).resolve().parents[1]
-SPEEDUP, RATE_HZ = 20.0, 10.0  # simulated s per wall s; streams asked for (light on 2 cores)
+# simulated s per wall s, and the streams asked for: 200 messages/s a stream, which the live
+# loop keeps up with on a loaded 2-core machine (nothing dropped after the start)
+SPEEDUP, RATE_HZ = 20.0, 10.0
 # the page's push is tested as soon as a calibration is READY (the vehicle's predicted error of
 # each compass within --max-predicted-error-deg, 1°): the push limit is that, not the default
 # 0.1°, which moderate_turn's compasses reach only after many minutes of sailing
