@@ -196,40 +196,54 @@ class Honest:
 
 def time_axis(t_s: ArrayLike, boot: ArrayLike, gap_s: float) -> Array:
     """One time axis for all boots, each after the last with ``gap_s`` between (no error is
-    correlated across a reboot: the EKF starts again)."""
+    correlated across a reboot: the EKF starts again), and within a boot every pause between
+    samples longer than ``gap_s`` shortened to it: no error is correlated across it either, and
+    the bins of the sums (:func:`_bin_sums`) then span the samples, not the pauses (hours
+    between legs, or a damaged time stamp a year away)."""
     t = np.asarray(t_s, float)
     boot = np.asarray(boot)
     out = np.empty_like(t)
     start = 0.0
     for b in np.unique(boot) if len(boot) else []:
-        rows = boot == b
-        tb = t[rows]
-        out[rows] = tb - tb.min() + start
-        start += float(tb.max() - tb.min()) + gap_s
+        rows = np.flatnonzero(boot == b)
+        order = rows[np.argsort(t[rows], kind="stable")]
+        steps = np.minimum(np.diff(t[order]), gap_s)
+        out[order] = start + np.r_[0.0, np.cumsum(steps)]
+        start = float(out[order[-1]]) + gap_s
     return out
 
 
-def _bin_sums(axis: Array, width_s: float, values: Array) -> tuple[Array, Array]:
-    """Sums of ``values`` (n, K) and counts in consecutive bins of ``width_s`` on ``axis``:
-    (nbins, K), (nbins,)."""
+def _bin_sums(axis: Array, width_s: float, values: Array) -> tuple[Array, Array, Array]:
+    """The occupied bins of ``width_s`` on ``axis`` (consecutive from its start): their
+    numbers (m,), the sums of ``values`` (n, K) in them (m, K) and their counts (m,). Only
+    the occupied ones: a sparse axis (long pauses, many boots) costs what its samples do."""
     idx = np.floor((axis - axis.min()) / width_s).astype(np.int64)
-    nb = int(idx.max()) + 1
     order = np.argsort(idx, kind="stable")
     si = idx[order]
     starts = np.flatnonzero(np.r_[True, si[1:] != si[:-1]])
-    sums = np.zeros((nb, values.shape[1]))
-    sums[si[starts]] = np.add.reduceat(values[order], starts, axis=0)
-    counts = np.zeros(nb)
-    counts[si[starts]] = np.diff(np.r_[starts, len(si)])
-    return sums, counts
+    sums = np.add.reduceat(values[order], starts, axis=0)
+    counts = np.diff(np.r_[starts, len(si)]).astype(float)
+    return si[starts], sums, counts
 
 
-def _lagged_sum(d: Array, kernel: Array) -> Array:
-    """Σ_ℓ k_ℓ Σ_b (D_b D_{b+ℓ}ᵀ + D_{b+ℓ} D_bᵀ) (k_0 once): (K, K) from bin sums (nb, K)."""
+def _pairs_by_lag(idx: Array, reach: int):
+    """(k, lag, mask) for the pairs of occupied bins ``idx[i]``, ``idx[i + k]`` at most
+    ``reach`` bins apart: ``lag = idx[i + k] − idx[i]`` for the i where ``mask``."""
+    for k in range(1, len(idx)):
+        lag = idx[k:] - idx[:-k]  # ≥ k, and growing with k for every i
+        mask = lag <= reach
+        if not mask.any():
+            return
+        yield k, lag, mask
+
+
+def _lagged_sum(idx: Array, d: Array, kernel: Array) -> Array:
+    """Σ_ℓ k_ℓ Σ_b (D_b D_{b+ℓ}ᵀ + D_{b+ℓ} D_bᵀ) (k_0 once): (K, K) from the sums (m, K) of
+    the occupied bins ``idx`` (:func:`_bin_sums`); an empty bin's D is zero."""
     out = kernel[0] * (d.T @ d)
-    for lag in range(1, min(len(kernel), len(d))):
-        c = d[:-lag].T @ d[lag:]
-        out += kernel[lag] * (c + c.T)
+    for k, lag, mask in _pairs_by_lag(idx, len(kernel) - 1):
+        c = (d[:-k][mask] * kernel[lag[mask]][:, None]).T @ d[k:][mask]
+        out += c + c.T
     return out
 
 
@@ -245,28 +259,30 @@ def process_meat(axis: Array, d: Array, process: GaussMarkov, thin: float) -> Ar
     if tau <= 0.0:
         return s2 * thin * (d.T @ d)
     width = tau / BIN_FRACTION
-    sums, counts = _bin_sums(axis, width, d)
+    idx, sums, counts = _bin_sums(axis, width, d)
     if process.mean_removed:
         sums = sums - np.outer(counts / counts.sum(), sums.sum(axis=0))
     kernel = np.exp(-np.arange(int(np.ceil(LAG_REACH * BIN_FRACTION)) + 1) / BIN_FRACTION)
-    return s2 * thin ** 2 * _lagged_sum(sums, kernel)
+    return s2 * thin ** 2 * _lagged_sum(idx, sums, kernel)
 
 
 def residual_correlation_s(axis: Array, res: Array) -> float:
     """Correlation time of the residuals (n, R) on the time axis: the lag at which their
     autocorrelation (bins of ACF_BIN_S, beyond the first bin's) has fallen by 1/e; 0 when
-    they are white at that resolution. (By FFT; empty bins count as gaps.)"""
-    sums, counts = _bin_sums(axis, ACF_BIN_S, res)
-    ok = counts > 0
-    if int(ok.sum()) < 8:
+    they are white at that resolution. (Over the occupied bins: empty ones count as gaps.)"""
+    idx, sums, counts = _bin_sums(axis, ACF_BIN_S, res)
+    if len(idx) < 8:
         return 0.0
-    mean = np.where(ok[:, None], sums / np.maximum(counts, 1)[:, None], 0.0)
-    mean[ok] -= mean[ok].mean(axis=0)
-    reach = min(int(ACF_REACH_S / ACF_BIN_S), len(mean) - 1)
-    size = 1 << int(np.ceil(np.log2(2 * len(mean))))
-    spec = np.fft.rfft(mean, size, axis=0)
-    cross = np.fft.irfft(np.sum(spec * spec.conj(), axis=1).real, size)[:reach + 1]
-    pairs = np.fft.irfft(np.abs(np.fft.rfft(ok.astype(float), size)) ** 2, size)[:reach + 1]
+    mean = sums / counts[:, None]
+    mean -= mean.mean(axis=0)
+    reach = min(int(ACF_REACH_S / ACF_BIN_S), int(idx[-1] - idx[0]))
+    cross = np.zeros(reach + 1)
+    pairs = np.zeros(reach + 1)
+    cross[0], pairs[0] = float(np.sum(mean * mean)), float(len(idx))
+    for k, lag, mask in _pairs_by_lag(idx, reach):
+        cross += np.bincount(lag[mask], np.sum(mean[:-k][mask] * mean[k:][mask], axis=1),
+                             reach + 1)
+        pairs += np.bincount(lag[mask], minlength=reach + 1)
     acf = cross / np.maximum(pairs, 1.0)
     if acf[0] <= 0.0:
         return 0.0
@@ -331,7 +347,7 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
     batch = max(BATCH_TAUS * tau_r, MIN_BATCH_S)
     batch = max(min(batch, span / MIN_BATCHES), 1e-3)
     g = np.matmul(s.jac.transpose(0, 2, 1), s.res[:, :, None])[:, :, 0]
-    sums, _ = _bin_sums(axis, batch, g)
+    _, sums, _ = _bin_sums(axis, batch, g)
     m_data = s.thin ** 2 * (sums.T @ sums) - (s.thin ** 2 - s.thin) * white_thin
     scale = np.sqrt(np.maximum(np.diag(m_model), 1e-300))
     excess = positive_part((m_data - m_model) / np.outer(scale, scale)) * np.outer(scale, scale)
