@@ -111,6 +111,7 @@ STREAM_OF_MESSAGE: dict[int, int] = {
 # the vehicle's boot clock going back by more than this on a link that stayed up: a reboot
 REBOOT_STEP_S = 2.0
 TCP_SILENCE_S = 10.0  # at least: a TCP connection with no heartbeat for this long is lost
+ABSENT_S = 3.0  # how long a stream never heard is waited for once the others are measured
 YIELD_EVERY = 32  # ``async for`` over a Subscription gives the loop back this often
 _CLOCK_MESSAGES = frozenset(("SYSTEM_TIME", "ATTITUDE"))
 
@@ -604,18 +605,25 @@ class MavlinkLink:
         return how
 
     async def measure_rates(self, messages: Iterable[int | str], *, span_s: float = 2.0,
-                            timeout_s: float = 8.0) -> dict[int, float]:
+                            timeout_s: float = 8.0, absent_s: float = ABSENT_S
+                            ) -> dict[int, float]:
         """Rates (Hz of the vehicle's clock) at which ``messages`` arrive from the vehicle,
         each over ``span_s`` of its clock or what came within ``timeout_s`` (0.0: fewer than
-        two). A message repeated with the same stamp counts once; one without a stamp
+        two). A message not heard at all gets ``absent_s`` more once all the others are
+        measured (a vehicle without a third IMU never sends SCALED_IMU3: no need to wait it
+        out). A message repeated with the same stamp counts once; one without a stamp
         (SIMSTATE) is placed on the vehicle's clock by the last ATTITUDE or SYSTEM_TIME."""
         mids = [message_id(m) for m in messages]
         names = {message_name(m): m for m in mids}
         stamps: dict[str, list[float]] = {n: [] for n in names}
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
+        shortened = False
         with self.subscribe(*names, maxsize=4096) as inbox:
             while any(len(ts) < 2 or ts[-1] - ts[0] < span_s for ts in stamps.values()):
+                if not shortened and all(not ts or (len(ts) >= 2 and ts[-1] - ts[0] >= span_s)
+                                         for ts in stamps.values()):
+                    deadline, shortened = min(deadline, loop.time() + absent_s), True
                 try:
                     async with asyncio.timeout_at(deadline):
                         msg = await inbox.get()
