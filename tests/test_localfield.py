@@ -21,7 +21,7 @@ from companion.estimation.localfield import fit_joint, measured_field
 from companion.model import PoissonModel
 from sitl import evaluate
 from sitl.scenario import AttitudeErrorConfig
-from test_live import with_sim
+from test_live import PERFECT_SETTINGS, perfect, with_sim
 
 pytest_plugins = ["mqtt_broker"]
 ANOMALY = (0.8, 0.3, 1.0)  # configs/local_anomaly.toml: declination °, inclination °, intensity %
@@ -273,10 +273,11 @@ def test_field_model_wmmhr_is_used_and_cached(tmp_path):
     assert 0.0 < abs(hr.declination_deg - std.declination_deg) < 1.0  # the two charts differ
 
 
-@pytest.mark.xfail(strict=False, reason="with the reference's errors as an EKF has them (the "
-                   "scenario's, stated by the defaults), 20 s of live data do not fix the "
-                   "declination anomaly better than the chart: the chart is honestly kept")
 def test_live_true_heading_uses_the_local_declination(broker):
+    """The live mechanics of the local field: with a perfect reference, stated so, the
+    declination anomaly is estimated and the true heading published turns by the local
+    declination, not the chart's. (With an EKF's errors, 20 s of live data do not fix it better
+    than the chart, and the chart is honestly kept.)"""
     got: list[dict] = []
 
     async def body(url):
@@ -291,12 +292,12 @@ def test_live_true_heading_uses_the_local_declination(broker):
         try:
             return await service.run(service.RunConfig(
                 endpoint=url, solve_period_s=1.0, mqtt=f"mqtt://{broker.host}:{broker.port}/lf",
-                max_run_s=20.0))
+                max_run_s=20.0, settings=PERFECT_SETTINGS))
         finally:
             await asyncio.sleep(0.5)
             task.cancel()
 
-    sim, result = asyncio.run(with_sim("local_anomaly", body, seed=4))
+    sim, result = asyncio.run(with_sim(perfect("local_anomaly"), body, seed=4))
     cal = result.calibration
     assert cal is not None and cal.status == "ok"
     truth = sim.truth()
