@@ -34,8 +34,9 @@ import numpy as np
 
 from companion import ardupilot, frames, geomag, quality
 from companion.estimation.lag import LagEstimate, estimate_lag, estimate_lag_vertical
+from companion.estimation.fit import FitError
 from companion.pipeline import (LAG_MIN_S, Calibration, Reference, Settings, calibrate_samples,
-                                choose_reference, gps_yaw_track)
+                                choose_reference, gps_yaw_track, lag_of)
 from companion.samples import SampleReservoir, YawTrack, align
 from companion.sources import LogError, MagStream, ParamEvent
 from companion.sources.tlog import MAG_MESSAGES, _Collector as MessageRows
@@ -48,6 +49,8 @@ MAG_WAIT_S = 10.0  # magnetometer rows with no attitude to align against are dro
 MAX_BUFFER_S = 120.0  # without auto_flush: flushed here all the same when none came this long
 OFFSET_ROWS = 512  # clock-offset rows kept (their median places the boot clock in UNIX time)
 MIN_SAMPLES = 200
+LAG_CHUNK_MIN = 100  # samples of a chunk for its own fit to measure the lag (no calibration yet)
+LAG_REALIGN_S = 0.02  # a lag step this large drops the samples aligned with the old lag
 WANTED = {*MAG_MESSAGES, "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "SYSTEM_TIME"}
 
 
@@ -378,7 +381,16 @@ class Collector:
         """Residual lag of a fresh, continuous chunk under the current calibration (the
         reservoir is spread, not continuous: the lag is measured here, before it)."""
         r = self._result(s.index)
-        if r is None or self.settings.lag_s is not None or len(s) < 20:
+        if self.settings.lag_s is not None or len(s) < 20:
+            return
+        if r is None:  # no calibration yet: the chunk's own fit, as the replay measures it
+            if self.reference is None or len(s) < LAG_CHUNK_MIN:
+                return
+            try:
+                est = lag_of(s, vertical_only=not self.reference.measured)
+            except FitError:
+                return
+            self._add_lag(est)
             return
         local = r.anomaly.apply(s.field_ned_mG)  # the field the model was fitted against
         fitted_in = self._correction(s.index, self.calibration.current_params).orientation
@@ -389,11 +401,18 @@ class Collector:
         else:  # no trusted yaw: by the vertical alone (pipeline.lag_of)
             est = estimate_lag_vertical(s.t_s, s.boot, s.roll_rad, s.pitch_rad, raw, r.fit.model,
                                         local[:, 2])
+        self._add_lag(est)
+
+    def _add_lag(self, est: LagEstimate) -> None:
         if np.isfinite(est.sigma_s) and est.sigma_s > 0:
             self._lag_sum[0] += est.lag_s / est.sigma_s ** 2
             self._lag_sum[1] += 1.0 / est.sigma_s ** 2
 
     def _update_lag(self) -> None:
+        """Apply the lag measured since the last step. Samples aligned with a lag that was
+        off by more than LAG_REALIGN_S are dropped: their field and attitude are of different
+        moments (in circles a yaw-free fit takes the turn rate times the lag for a soft-iron
+        rotation about the vertical: 0.11 s at 21°/s, 2.3°, on real ArduPilot SITL)."""
         num, den = self._lag_sum
         if den <= 0:
             return
@@ -401,6 +420,8 @@ class Collector:
         if abs(step) > max(2.0 * sigma, LAG_MIN_S):
             self.lag_s += step
             self._lag_sum = [0.0, 0.0]
+            if abs(step) > LAG_REALIGN_S:
+                self.reservoirs.clear()
 
     def _gyro_track(self, boot: int, arrival: list[float]) -> YawTrack | None:
         """The gyrocompass's recent headings on the vehicle's boot clock: both are stamped on

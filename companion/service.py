@@ -448,6 +448,10 @@ class Service:
         wanted, left = self.push_set(cal)
         for why in left:
             self.say(f"push leaves {why}")
+        for r in cal.compasses:  # and what each compass written is predicted to show
+            if r.solution.params and r.solution.params.keys() <= wanted.keys():
+                self.say(f"push writes compass {r.index}: {r.vehicle_error_deg:.3f}° predicted "
+                         "on the vehicle")
         result = await push(self.link, wanted, backup_dir=self.push_dir(),
                             reboot=self.cfg.reboot, client=self.params,
                             armed_modes=self.cfg.push_armed_modes)

@@ -80,8 +80,10 @@ def test_live_push_at_sea_pending_until_disarmed_then_heading_against_simstate(
     """``companion run --push --reboot`` (its own process) at sea — waves, circles, compass 1
     disturbed, EK3_SRC1_YAW = 1: it names the yaw-free reference, becomes READY, and its push,
     refused while the boat is armed, waits (PENDING, nothing written) and goes, verified, when
-    the boat disarms. Then, circling again, each compass's heading against SIMSTATE: compass 1
-    much better than before, the exact ones not wrecked."""
+    the boat disarms. Then, circling again, each compass's heading against SIMSTATE (SITL's
+    DataFlash log: the moment each field was read): the exact compasses 2 and 3 are kept
+    (nothing written for them), and compass 1's heading after the push is within 2x its
+    vehicle-side predicted error + 0.03° (issues 15 and 16)."""
     t0 = time.monotonic()
     state = tmp_path / "state"
 
@@ -117,6 +119,7 @@ def test_live_push_at_sea_pending_until_disarmed_then_heading_against_simstate(
     with ap.ArduPilotSitl.start(tmp_path / "sitl", speedup=SPEEDUP) as sitl:
         (companion, code, final, report, before, after, dec, untouched, wanted, on_vehicle,
          pending_s, pushed_s) = run(main(), 600.0)
+    logs = sitl.dataflash_logs()  # read once SITL has stopped (its log complete)
     assert code == 0, "\n".join(companion.lines[-20:])
     assert companion.said("heading reference: yaw-free solve"), "the reference was not named"
     assert companion.said("PUSHING"), "no push was tried"
@@ -125,23 +128,28 @@ def test_live_push_at_sea_pending_until_disarmed_then_heading_against_simstate(
     assert report["status"] == "verified", report["messages"]
     for name, value in wanted.items():
         assert np.float32(on_vehicle[name]) == np.float32(value), name
-    rms = {i: (before.heading_rms_deg(i, dec), after.heading_rms_deg(i, dec))
-           for i in sorted(after.mags)}
+    assert len(logs) == 1 + bool(report["rebooted"]), logs
+    truth = (ap.Truth.from_dataflash(logs[0], before.t_s[0], before.t_s[-1]),
+             ap.Truth.from_dataflash(logs[-1], after.t_s[0], after.t_s[-1]))
+    rms = {i: tuple(t.heading_rms_deg(i, dec) for t in truth) for i in (1, 2, 3)}
+    predicted = {int(line.split("compass ")[1].split(":")[0]):
+                 float(line.split(": ")[-1].split("°")[0])
+                 for line in companion.said("push writes compass ")}  # the last push's
     print(f"\npending at {pending_s:.0f} s, {final} at {pushed_s:.0f} s "
           f"(rebooted: {report['rebooted']}); heading against SIMSTATE, RMS before -> after "
-          "the push (deg): " + ", ".join(f"compass {i}: {b:.2f} -> {a:.2f}"
-                                        for i, (b, a) in rms.items())
+          "the push (deg): " + ", ".join(
+              f"compass {i}: {b:.3f} -> {a:.3f}"
+              + (f" (predicted {predicted[i]:.3f})" if i in predicted else " (kept)")
+              for i, (b, a) in rms.items())
           + f"; spans {before.heading_span_deg():.0f} / {after.heading_span_deg():.0f} deg"
           + f"; wall {time.monotonic() - t0:.0f} s")
-    b1, a1 = rms[1]
-    assert b1 > 5.0, rms  # the injected error is there
-    # better, though far from the predicted 0.3 deg: 1.3 to 5.3 deg were seen after the push
-    # (the live yaw-free fit at sea; the honest-accuracy study has these logs)
-    assert a1 < 0.5 * b1, rms
-    for index in (2, 3):  # exact before (the measurement's floor: 0.1 to 1.8 deg seen); after
-        # the push 1.5 to 5.3 deg were seen: keeping an exact compass is the do-no-harm
-        # decision of another change; here only "not wrecked"
-        assert rms[index][0] < 2.5 and rms[index][1] < 8.0, rms
+    assert rms[1][0] > 5.0, rms  # the injected error is there
+    for index in (2, 3):  # exact: the measurement's floor, kept, nothing written for them
+        assert rms[index][0] < 0.2 and rms[index][1] < 0.2, rms
+        assert companion.said(f"push leaves compass {index}: keeps its current calibration")
+        assert not [n for n in wanted if n.startswith("COMPASS_") and str(index) in n], wanted
+    assert set(predicted) == {1}, predicted
+    assert rms[1][1] <= 2.0 * predicted[1] + 0.03, (rms, predicted)
 
 
 def test_custom_orientation_push_reboots_reconnects_and_reverifies(

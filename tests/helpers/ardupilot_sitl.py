@@ -15,9 +15,16 @@
   the machine may be loaded.
 - ``--serial0 tcp:0`` starts the simulation without waiting for a client on SERIAL0 (the flag
   survives a reboot), so the ground station on SERIAL1 can set it up before the companion comes.
-- The truth: SIMSTATE (the simulator's attitude) with the ATTITUDE stamp sent beside it, and the
-  published field of each compass timed by when it changed (the compass runs at 10 Hz), about
-  50 ms behind that moment (../shared/ardupilot-sitl/README.md).
+- The truth for a compass's heading: SITL's own DataFlash log (``logs/*.BIN``, written while
+  armed): SIM (the simulator's attitude, SIMSTATE's, 50 Hz, stamped) and MAG (each compass's
+  published field, int16 mG, with ``S``, the moment it was read). The field read at ``S`` is
+  the mean of the 100 Hz samples since the read before (AP_Compass_SITL::_timer,
+  AP_Compass_Backend::accumulate_sample/drain_accumulated_samples), 50 ms before ``S``
+  (``MAG_LAG_S``). Over MAVLink the moment is not known: the message repeating a value is sent
+  0–100 ms after the read, a phase that differs from run to run and across a reboot, and
+  SIMSTATE has no stamp of its own; at the 21°/s of the circles that made 0.1–1.8° of
+  heading "error" of an exact compass (benchmarks/sitl_truth.py). :meth:`Gcs.record` stays
+  for what needs no such timing (the EKF's yaw against SIMSTATE).
 """
 
 from __future__ import annotations
@@ -38,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from companion import frames
+from companion import ardupilot, frames
 from companion.link.mavlink import MavlinkLink, mavlink
 from companion.link.params import ParamClient
 
@@ -48,7 +55,7 @@ START_SCRIPT = SITL_DIR / "start-motorboat"
 START_TIMEOUT_S = 60.0  # for the ports to listen (a loaded machine: generous)
 GCS_SYSTEM = 255  # SYSID_MYGCS: ArduPilot takes RC overrides only from its ground station
 FORCE_ARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: arm/disarm whatever the checks say
-MAG_LAG_S = 0.05  # the published field is this far behind the moment it changed
+MAG_LAG_S = 0.05  # the field read at MAG.S is the mean of the 10 ms samples of the 100 ms before
 
 # A moderate sea (about ±8° pitch heading into it: README there) and circles (RC override)
 WAVES = {"SIM_WAVE_ENABLE": 1.0, "SIM_WAVE_AMP": 2.0, "SIM_WAVE_LENGTH": 40.0,
@@ -106,6 +113,10 @@ class ArduPilotSitl:
     @property
     def log_path(self) -> Path:
         return self.workdir / "sitl.out"
+
+    def dataflash_logs(self) -> list[Path]:
+        """SITL's DataFlash logs so far, oldest first (a new one at every boot)."""
+        return sorted((self.workdir / "logs").glob("*.BIN"))
 
     @classmethod
     @contextlib.contextmanager
@@ -198,8 +209,10 @@ class ArduPilotSitl:
 
 @dataclass
 class Truth:
-    """What the ground station saw: SIMSTATE on the ATTITUDE clock, and per compass the
-    published field (body FRD, mG) stamped when it changed."""
+    """SIMSTATE (the simulator's attitude) and per compass the published field (body FRD, mG)
+    with the moment it was read: from SITL's DataFlash log (:meth:`from_dataflash`, exact), or
+    as the ground station saw them (:meth:`Gcs.record`: SIMSTATE on the ATTITUDE clock, the
+    field stamped by the message that changed it, a phase off by up to 100 ms)."""
 
     t_s: np.ndarray  # (N,) boot s of each SIMSTATE
     roll_rad: np.ndarray
@@ -208,11 +221,43 @@ class Truth:
     ekf_yaw_rad: np.ndarray  # ATTITUDE.yaw beside it
     mags: dict[int, tuple[np.ndarray, np.ndarray]]  # index -> (t_s (M,), field_mG (M, 3))
 
+    @classmethod
+    def from_dataflash(cls, path: Path, t0_s: float = -math.inf, t1_s: float = math.inf
+                       ) -> Truth:
+        """SIM, ATT and MAG of SITL's DataFlash log ``path`` between boot times ``t0_s`` and
+        ``t1_s`` (a compass's moment: MAG.S, when it was read; ATT: the EKF, beside SIM)."""
+        from pymavlink import DFReader
+
+        log = DFReader.DFReader_binary(str(path), zero_time_base=True)
+        sim: list[tuple[float, float, float, float]] = []
+        att: list[tuple[float, float]] = []
+        mags: dict[int, dict[float, tuple[float, float, float]]] = {1: {}, 2: {}, 3: {}}
+        while (m := log.recv_match(type=["SIM", "ATT", "MAG"])) is not None:
+            kind = m.get_type()
+            if kind == "SIM":
+                sim.append((m.TimeUS * 1e-6, m.Roll, m.Pitch, m.Yaw))
+            elif kind == "ATT":
+                att.append((m.TimeUS * 1e-6, m.Yaw))
+            elif m.I < 3:
+                mags[m.I + 1][m.S * 1e-6] = (float(m.MagX), float(m.MagY), float(m.MagZ))
+        s, a = np.array(sim), np.array(att)
+        s = s[(s[:, 0] >= t0_s) & (s[:, 0] <= t1_s)]
+        rad = np.radians(s[:, 1:])
+        ekf = np.interp(s[:, 0], a[:, 0], np.unwrap(np.radians(a[:, 1])))
+        out = {}
+        for i, v in mags.items():
+            t = np.array(sorted(v))
+            t = t[(t >= t0_s) & (t <= t1_s)]
+            if len(t) > 10:
+                out[i] = (t, np.array([v[k] for k in t]))
+        return cls(s[:, 0], rad[:, 0], rad[:, 1], rad[:, 2], ekf, out)
+
     def heading_error_deg(self, index: int, declination_deg: float) -> np.ndarray:
         """Compass ``index``'s tilt-compensated heading plus the declination, minus SIMSTATE's
-        yaw, at each change of its field (degrees, wrapped to ±180)."""
+        yaw, at each reading of its field (degrees, wrapped to ±180); the int16 field taken at
+        the middle of its interval (truncated toward zero)."""
         t, b = self.mags[index]
-        t = t - MAG_LAG_S
+        t, b = t - MAG_LAG_S, ardupilot.dequantise(b)
         ok = (t > self.t_s[0]) & (t < self.t_s[-1])
         t, b = t[ok], b[ok]
         yaw = np.unwrap(self.yaw_rad)
