@@ -76,7 +76,7 @@ def study(tlog: Path) -> list[str]:
         # the body field as this compass publishes it with the parameters in effect or proposed
         def vehicle(params: dict[str, float]):
             corr = ardupilot.CompassCorrection.from_params(r.index, params)
-            return lambda b: corr.apply(truth.distort(b) @ corr.orientation)
+            return lambda b: corr.apply(truth.distort(b))
 
         before = rms(vehicle(start))
         companion = rms(lambda b: r.fit.model.correct(truth.distort(b)))
