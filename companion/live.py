@@ -409,10 +409,12 @@ class Collector:
             self._lag_sum[1] += 1.0 / est.sigma_s ** 2
 
     def _update_lag(self) -> None:
-        """Apply the lag measured since the last step. Samples aligned with a lag that was
-        off by more than LAG_REALIGN_S are dropped: their field and attitude are of different
-        moments (in circles a yaw-free fit takes the turn rate times the lag for a soft-iron
-        rotation about the vertical: 0.11 s at 21°/s, 2.3°, on real ArduPilot SITL)."""
+        """Apply the lag measured since the last step. Before the first calibration, samples
+        aligned with a lag that was off by more than LAG_REALIGN_S are dropped: their field and
+        attitude are of different moments (in circles a yaw-free fit takes the turn rate times
+        the lag for a soft-iron rotation about the vertical: 0.11 s at 21°/s, 2.3°, on real
+        ArduPilot SITL). Once a calibration stands on them they are kept; the lag is saved
+        with them in the state directory, so a restart does not measure it afresh."""
         num, den = self._lag_sum
         if den <= 0:
             return
@@ -420,7 +422,7 @@ class Collector:
         if abs(step) > max(2.0 * sigma, LAG_MIN_S):
             self.lag_s += step
             self._lag_sum = [0.0, 0.0]
-            if abs(step) > LAG_REALIGN_S:
+            if abs(step) > LAG_REALIGN_S and self.calibration is None:
                 self.reservoirs.clear()
 
     def _gyro_track(self, boot: int, arrival: list[float]) -> YawTrack | None:

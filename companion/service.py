@@ -121,6 +121,7 @@ def _save_state(state_dir: Path, collector: Collector) -> None:
         for name in _ARRAYS:
             arrays[f"c{index}_{name}"] = getattr(s, name)
         arrays[f"c{index}_message"] = np.array(s.message)
+    arrays["lag_s"] = np.array(collector.lag_s)  # the lag they were aligned with
     tmp = state_dir / ".samples.tmp.npz"
     with open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
@@ -157,6 +158,8 @@ def load_state(state_dir: Path, collector: Collector) -> int:
                 collector.reservoirs[index] = res
                 collector.messages[index] = s.message
                 n += len(s)
+            if "lag_s" in z and np.isfinite(z["lag_s"]):  # the lag those samples were aligned
+                collector.lag_s = float(z["lag_s"])  # with: a re-measured one must not drop them
         return n
     except Exception as exc:  # noqa: BLE001 - any damage: set aside, say so, start afresh
         aside = path.with_name(f"samples.corrupt-{int(time.time())}.npz")

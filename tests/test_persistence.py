@@ -185,3 +185,20 @@ def test_a_leftover_temporary_file_is_ignored(tmp_path):
     path = good_state(tmp_path)
     (tmp_path / ".samples.tmp.npz").write_bytes(path.read_bytes()[:1000])  # cut mid-write
     assert load_state(tmp_path, Collector(Settings())) == 600
+
+
+def test_the_lag_is_saved_with_the_samples_aligned_with_it(tmp_path):
+    """The samples were aligned with the collector's lag: a restart takes it back with them,
+    so measuring it afresh finds no step and drops nothing (companion.live._update_lag)."""
+    from companion.live import Collector
+    from companion.pipeline import Settings
+    from companion.service import load_state, save_state
+
+    good_state(tmp_path)
+    c = Collector(Settings())
+    assert load_state(tmp_path, c) == 600 and c.lag_s == 0.0
+    c.lag_s = 0.105
+    save_state(tmp_path, c)
+    again = Collector(Settings())
+    assert load_state(tmp_path, again) == 600
+    assert again.lag_s == pytest.approx(0.105)
