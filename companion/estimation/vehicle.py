@@ -230,5 +230,5 @@ def decide(current: VehicleError, new: VehicleError, bias_deg: float = 0.0) -> t
                     f"{margin:.3f}° ({HARM_SIGMAS:.0f}σ of the fit and of the reference's bias)")
 
 
-__all__ = ["Grid", "SymmetricFit", "VehicleError", "bias_heading_sigma_deg", "decide", "fit_symmetric",
-           "heading_errors_deg", "predict", "without_vertical_rotation"]
+__all__ = ["Grid", "SymmetricFit", "VehicleError", "bias_heading_sigma_deg", "decide",
+           "fit_symmetric", "heading_errors_deg", "predict", "without_vertical_rotation"]
