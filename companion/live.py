@@ -314,6 +314,7 @@ class Collector:
         for name in ("attitude", "gps", "global_position", "system_time", "gps_unix",
                      "record_time"):
             setattr(new, name, getattr(kept, name) + getattr(new, name))
+        self._update_lag()  # at once: a step before the first calibration drops little
         return done.added
 
     def _align(self, rows: MessageRows, arrival: list[float], epoch: int,
