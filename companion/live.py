@@ -50,7 +50,6 @@ MAX_BUFFER_S = 120.0  # without auto_flush: flushed here all the same when none 
 OFFSET_ROWS = 512  # clock-offset rows kept (their median places the boot clock in UNIX time)
 MIN_SAMPLES = 200
 LAG_CHUNK_MIN = 100  # samples of a chunk for its own fit to measure the lag (no calibration yet)
-LAG_REALIGN_S = 0.02  # a lag step this large drops the samples aligned with the old lag
 WANTED = {*MAG_MESSAGES, "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "SYSTEM_TIME"}
 
 
@@ -196,6 +195,7 @@ class Collector:
         self._arrival: collections.deque[float] = collections.deque(maxlen=256)
         self.lag_s = settings.lag_s or 0.0  # magnetometer behind attitude, applied at align
         self._lag_sum = [0.0, 0.0]  # Σ τ/σ², Σ 1/σ² of the chunks since the last update
+        self.lag_known = settings.lag_s is not None  # given, measured or restored
 
     # --- state ---------------------------------------------------------------------------
     def set_state(self, state: State) -> None:
@@ -347,15 +347,20 @@ class Collector:
                 continue
             sub = MagStream(mag.index, mag.message, mag.t_s[keep], mag.boot[keep],
                             mag.field_mG[keep])
+            def aligned(lag_s: float) -> Any:
+                return align(data, sub, max_gap_s=self.settings.max_gap_s,
+                             position=self.settings.position,
+                             decimal_year=self.settings.decimal_year,
+                             field_model=self.settings.field_model, yaw_track=track,
+                             lag_s=lag_s)
             try:
-                s = align(data, sub, max_gap_s=self.settings.max_gap_s,
-                          position=self.settings.position, decimal_year=self.settings.decimal_year,
-                          field_model=self.settings.field_model, yaw_track=track,
-                          lag_s=self.lag_s)
+                s = aligned(self.lag_s)
             except LogError:
                 self.rejected += len(sub.t_s)  # e.g. no GPS fix yet: nothing to align against
                 last_cut[mag.index] = cut
                 continue
+            if self._first_lag(s):  # the chunk again, with the lag it showed
+                s = aligned(self.lag_s)
             self.rejected += sum(s.rejected.values())
             self._measure_lag(s)
             orientation = self._orientation(mag.index, params)
@@ -404,18 +409,34 @@ class Collector:
                                         local[:, 2])
         self._add_lag(est)
 
+    def _first_lag(self, s: Any) -> bool:
+        """Before any lag is known (none given, none measured, none restored): the first chunk
+        long enough measures it with its own fit (``pipeline.lag_of``, as the replay does), so
+        that no sample is kept aligned with a lag far off (in circles a yaw-free fit takes the
+        turn rate times the lag for a soft-iron rotation about the vertical: 0.11 s at 21°/s,
+        2.3°, on real ArduPilot SITL). True when the lag was set: align the chunk again."""
+        if self.lag_known or self.settings.lag_s is not None or self.reference is None \
+                or len(s) < LAG_CHUNK_MIN:
+            return False
+        try:
+            est = lag_of(s, vertical_only=not self.reference.measured)
+        except FitError:
+            return False
+        self.lag_known = True
+        if not (np.isfinite(est.lag_s) and abs(est.lag_s) >= max(2.0 * est.sigma_s, LAG_MIN_S)):
+            return False
+        self.lag_s += est.lag_s
+        return True
+
     def _add_lag(self, est: LagEstimate) -> None:
         if np.isfinite(est.sigma_s) and est.sigma_s > 0:
             self._lag_sum[0] += est.lag_s / est.sigma_s ** 2
             self._lag_sum[1] += 1.0 / est.sigma_s ** 2
 
     def _update_lag(self) -> None:
-        """Apply the lag measured since the last step. Before the first calibration, samples
-        aligned with a lag that was off by more than LAG_REALIGN_S are dropped: their field and
-        attitude are of different moments (in circles a yaw-free fit takes the turn rate times
-        the lag for a soft-iron rotation about the vertical: 0.11 s at 21°/s, 2.3°, on real
-        ArduPilot SITL). Once a calibration stands on them they are kept; the lag is saved
-        with them in the state directory, so a restart does not measure it afresh."""
+        """Apply the lag measured since the last step (to the samples to come: those kept stay
+        as they are; after :meth:`_first_lag` the steps are small). The lag is saved with the
+        samples in the state directory, so a restart does not measure it afresh."""
         num, den = self._lag_sum
         if den <= 0:
             return
@@ -423,8 +444,6 @@ class Collector:
         if abs(step) > max(2.0 * sigma, LAG_MIN_S):
             self.lag_s += step
             self._lag_sum = [0.0, 0.0]
-            if abs(step) > LAG_REALIGN_S and self.calibration is None:
-                self.reservoirs.clear()
 
     def _gyro_track(self, boot: int, arrival: list[float]) -> YawTrack | None:
         """The gyrocompass's recent headings on the vehicle's boot clock: both are stamped on

@@ -159,7 +159,8 @@ def load_state(state_dir: Path, collector: Collector) -> int:
                 collector.messages[index] = s.message
                 n += len(s)
             if "lag_s" in z and np.isfinite(z["lag_s"]):  # the lag those samples were aligned
-                collector.lag_s = float(z["lag_s"])  # with: a re-measured one must not drop them
+                collector.lag_s = float(z["lag_s"])  # with, not measured afresh for the next
+                collector.lag_known = True
         return n
     except Exception as exc:  # noqa: BLE001 - any damage: set aside, say so, start afresh
         aside = path.with_name(f"samples.corrupt-{int(time.time())}.npz")
