@@ -13,6 +13,7 @@ publishes; beside each, its prediction.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import tempfile
 from pathlib import Path
@@ -22,11 +23,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sitl  # noqa: E402
-from companion import ardupilot, frames  # noqa: E402
+from companion import ardupilot  # noqa: E402
 from companion.estimation.ellipsoid import fit_ellipsoid  # noqa: E402
-from companion.estimation.fit import fit_poisson  # noqa: E402
-from companion.estimation.observability import observability  # noqa: E402
-from companion.pipeline import Settings, calibrate  # noqa: E402
+from companion.pipeline import Settings, calibrate, calibrate_samples  # noqa: E402
 from companion.sources.read import read_log  # noqa: E402
 from sitl import evaluate  # noqa: E402
 
@@ -94,7 +93,17 @@ def scenario_rows(workdir: Path) -> tuple[list[str], dict[str, object]]:
     return rows, kept
 
 
+def first_seconds(s, seconds: float):
+    """The aligned samples ``s`` of their first ``seconds``."""
+    keep = s.t_s - s.t_s[0] <= seconds
+    return dataclasses.replace(s, **{f.name: getattr(s, f.name)[keep]
+                                     for f in dataclasses.fields(s)
+                                     if isinstance(getattr(s, f.name), np.ndarray)})
+
+
 def rolling_rows(kept: dict[str, object]) -> list[str]:
+    """The calibration of the first k s of each log, as the live companion would make it then
+    (calibrate_samples: its honest prediction, its status), against the truth."""
     rows = ["| scenario | rate Hz | to 0.5° predicted s | to 0.5° actual s | to 0.1° predicted s |"
             " to 0.1° actual s |", "|---|---|---|---|---|---|"]
     for name in ("two_axis_fixed_heading", "moderate_turn", "calm_turn"):
@@ -106,21 +115,18 @@ def rolling_rows(kept: dict[str, object]) -> list[str]:
         found: dict[str, float | None] = {k: None for k in ("p5", "a5", "p1", "a1")}
         model, _ = evaluate.truth_model(truth, r.index)
         for k in ROLLING_STEPS_S:
-            m = t <= k
-            if m.sum() < 20:
+            if (t <= k).sum() < 200:
                 continue
-            eb = frames.earth_to_body(s.field_ned_mG[m], s.roll_rad[m], s.pitch_rad[m],
-                                      s.yaw_rad[m])
-            fit = fit_poisson(eb, s.raw_mG[m])
-            obs = observability(fit, s.field_ned_mG.mean(axis=0), s.yaw_rad[m], s.roll_rad[m],
-                                s.pitch_rad[m], 1.0)
-            roll = max(abs(v) for v in obs.roll_range_deg)
-            pitch = max(abs(v) for v in obs.pitch_range_deg)
-            actual = _rms(lambda b: fit.model.correct(model.distort(b)), truth, roll, pitch)
-            for key, value, bar in (("p5", obs.predicted_heading_error_deg, 0.5),
-                                    ("a5", actual, 0.5),
-                                    ("p1", obs.predicted_heading_error_deg, 0.1),
-                                    ("a1", actual, 0.1)):
+            sub = calibrate_samples([first_seconds(s, k)], cal.current_params, Settings(),
+                                    cal.earth_field.decimal_year, cal.reference,
+                                    cal.earth_field).compasses[0]
+            o = sub.observability
+            roll = max(abs(v) for v in o.roll_range_deg)
+            pitch = max(abs(v) for v in o.pitch_range_deg)
+            actual = _rms(lambda b: sub.fit.model.correct(model.distort(b)), truth, roll, pitch)
+            predicted = o.predicted_heading_error_deg if sub.status == "ok" else np.inf
+            for key, value, bar in (("p5", predicted, 0.5), ("a5", actual, 0.5),
+                                    ("p1", predicted, 0.1), ("a1", actual, 0.1)):
                 if found[key] is None and value <= bar:
                     found[key] = k
         cells = [f"{found[k]}" if found[k] is not None else f"> {int(t[-1])}"
@@ -133,7 +139,8 @@ def main() -> list[str]:
     with tempfile.TemporaryDirectory() as d:
         rows, kept = scenario_rows(Path(d))
         out = ["### Heading RMS on independent headings and tilts", "", *rows, "",
-               "### Seconds of rolling to reach a heading accuracy (fit on the first k s)", "",
+               "### Seconds of rolling to reach a heading accuracy (the calibration of the first k s, "
+               "as the companion makes it: predicted counts only when accepted)", "",
                *rolling_rows(kept)]
     print("\n".join(out))
     return out

@@ -63,6 +63,61 @@ def test_a_held_term_costs_what_its_spread_drags_the_free_one_by():
     assert cov[0, 1] == pytest.approx(-1.5 / 4.0 * 0.09)
 
 
+def _sensitivities(rng, n=6000, hz=10.0):
+    """Synthetic sensitivities of a 12-term fit: J (n, 3, 12), K (n, 3, 3), yaw rate."""
+    t = np.arange(n) / hz
+    jac = rng.normal(0.0, 1.0, (n, 3, 12))
+    periods = rng.uniform(5.0, 60.0, (3, 3))  # K moves with the waves and the heading
+    by_angle = 100.0 * np.sin(2 * np.pi * t[:, None, None] / periods + rng.uniform(0, 6, (3, 3)))
+    rate = np.zeros((n, 3))
+    rate[n // 3: 2 * n // 3, 2] = np.radians(2.0)  # a turn between two straight legs
+    return t, jac, by_angle, rate
+
+
+def test_reference_errors_larger_than_stated_are_read_from_the_residuals():
+    """(U8): residuals moved by roll/pitch errors 2.5× the stated σ give s² ≈ 6.25 (600 s: ±35 %); errors
+    at half the stated give the stated (s = 1: never below)."""
+    rng = np.random.default_rng(2)
+    t, jac, by_angle, rate = _sensitivities(rng)
+    stated = uncertainty.ReferenceErrors.stated(vertical_drift_deg=0.0, yaw_source="none")
+    for k, lo, hi in ((2.5, 4.0, 8.5), (0.5, 1.0, 1.0)):  # 6.25 ± the spread of 70 τ
+        da = np.stack([gauss_markov(rng, t, k * 0.25, 8.5), gauss_markov(rng, t, k * 0.25, 8.5),
+                       np.zeros(len(t))], 1)
+        res = np.einsum("nrc,nc->nr", by_angle, da) + rng.normal(0.0, 1.0, (len(t), 3))
+        sens = uncertainty.Sensitivities(t, np.zeros(len(t), np.int64), jac, res, by_angle, rate)
+        s2 = uncertainty.reference_scale2(sens, stated, uncertainty.white_level(t, res))
+        assert lo <= s2 <= hi, (k, s2)
+
+
+def test_a_tilt_coupled_to_the_turn_is_read_from_the_residuals():
+    """(U9): a roll error of κ·r̄ in the residuals (κ = 0.1 s) is found within 3.5σ of its
+    estimate's own σ (~5 % of κ), and none where there is none (within 3σ of 0); M_turn is
+    (κ̂² + σ_κ̂²) L Lᵀ (a loose prior). Where the motion cannot show it (a steady turn all
+    through), the prior's σ_κ0 is what counts."""
+    rng = np.random.default_rng(3)
+    t, jac, by_angle, rate = _sensitivities(rng)
+    turn = uncertainty.turn_rate(t, rate[:, 2], 8.5)
+    assert turn[len(t) // 2] == pytest.approx(np.radians(2.0)) and turn[0] == 0.0
+    for kappa in (0.1, 0.0):
+        res = by_angle[:, :, 0] * (kappa * turn)[:, None] + rng.normal(0, 1, (len(t), 3))
+        sens = uncertainty.Sensitivities(t, np.zeros(len(t), np.int64), jac, res, by_angle, rate)
+        meat, found = uncertainty.turn_coupling_meat(sens, t, 20.0, 8.5, prior_s=1.0)
+        u = by_angle[:, :, 0] * turn[:, None]
+        lever = np.einsum("nrp,nr->p", jac, u)
+        sigma = 1.0 / np.sqrt(np.sum(u ** 2))  # κ̂'s own σ in unit white noise (~5 % of κ)
+        if kappa:
+            assert abs(found - kappa) < 3.5 * sigma
+            assert abs(found * lever[0]) <= np.sqrt(meat[0, 0]) <= 1.2 * abs(found * lever[0])
+        else:
+            assert abs(found) < 3 * np.sqrt(meat[0, 0]) / abs(lever[0])
+    steady = np.full_like(rate, np.radians(2.0)) * [0, 0, 1]
+    jac = np.concatenate([jac, by_angle[:, :, :1] * np.radians(2.0)], axis=2)  # J takes u
+    sens = uncertainty.Sensitivities(t, np.zeros(len(t), np.int64), jac, res, by_angle, steady)
+    meat, _ = uncertainty.turn_coupling_meat(sens, t, 20.0, 8.5, prior_s=0.02)
+    lever = np.einsum("nrp,nr->p", jac, by_angle[:, :, 0] * np.radians(2.0))
+    assert np.sqrt(meat[0, 0]) == pytest.approx(0.02 * abs(lever[0]), rel=0.01)
+
+
 # --- correlated residuals: the prediction holds -------------------------------------------
 
 def test_prediction_holds_on_ekf_like_reference_errors():
@@ -87,6 +142,39 @@ def test_prediction_holds_on_ekf_like_reference_errors():
     ratio = float(np.sqrt(np.mean(d ** 2) / np.mean(p ** 2)))
     assert 0.5 <= ratio <= 2.0, (d, p)
     assert np.all(d / p <= 3.0) and np.all(d / p >= 1.0 / 3.0), (d, p)
+
+
+def test_prediction_holds_on_reference_errors_larger_than_stated():
+    """The reference's random errors 2.5× the honest defaults (a rougher sea, a worse IMU),
+    not stated: the residuals show it (U8), and the prediction still holds over four voyages."""
+    delivered, predicted = [], []
+    for seed in range(20, 24):
+        s, truth = ship(n=N, seed=seed, turn_deg=360.0, errors=Errors().scaled(2.5))
+        r = calibrated(s)
+        assert r.fit.honest.reference_scale >= 1.5
+        delivered.append(delivered_deg(r.fit.model, truth))
+        predicted.append(r.observability.predicted_heading_error_deg)
+    d, p = np.array(delivered), np.array(predicted)
+    assert np.sqrt(np.mean(d ** 2) / np.mean(p ** 2)) <= 2.0, (d, p)
+    assert np.all(d / p <= 3.0), (d, p)
+
+
+def test_prediction_holds_with_a_tilt_coupled_to_the_turn():
+    """A turn between two straight legs at one heading, 66°N, a reference whose roll errs by
+    0.1 s × the turn rate (0.06° at 0.6°/s: 20 % of the centripetal acceleration missed at
+    5 m/s, 20× ArduPilot SITL's EKF3) besides the EKF-like errors: the prediction holds over
+    four voyages. (The fit absorbs most of such a tilt here, so the residuals hardly show it
+    (U9); at 0.3 s and more the prediction under-claims.)"""
+    delivered, predicted = [], []
+    for seed in range(30, 34):
+        s, truth = ship(n=N, seed=seed, turn_deg=360.0, lat_deg=66.0, straight_fraction=0.25,
+                        errors=Errors(turn_coupling_s=0.1))
+        r = calibrated(s)
+        delivered.append(delivered_deg(r.fit.model, truth))
+        predicted.append(r.observability.predicted_heading_error_deg)
+    d, p = np.array(delivered), np.array(predicted)
+    assert np.sqrt(np.mean(d ** 2) / np.mean(p ** 2)) <= 2.0, (d, p)
+    assert np.all(d / p <= 3.0), (d, p)
 
 
 def test_a_perfect_reference_stated_as_such_is_not_penalised():

@@ -63,6 +63,36 @@ direction,
 residuals show beyond the stated reference errors counts, and a stated error the residuals
 cannot show (absorbed by the fit) counts too.
 
+(f) The stated reference errors as the residuals show them. The stated σ of the reference's
+    slow errors (the processes of (U4) with a correlation time) may be too small for this
+    vehicle: an EKF in a rougher sea, a worse IMU. What the residuals vary by beyond their white
+    part is compared with what the stated slow errors alone would make them vary by,
+
+        s² = max(1, Σ_i Σ_r (r̂_ir² − σ_w,r²) / Σ_i Σ_r Σ_c K_irc² σ_c²)                 (U8)
+
+    and the slow processes of (U4) and the bias of (U7) are counted at s² times their stated
+    variance. Never below the stated (the fit absorbs part of the errors, and a quiet residual
+    does not prove a good reference); above it whatever makes the residuals vary slowly (the
+    reference, or the magnetometer's own drift) is taken to move the fit as a reference error
+    would. ``Honest.reference_scale`` reports s.
+
+(g) A tilt coupled to the turn. A filter that misses part of the centripetal acceleration
+    tilts its vertical towards the outside of a turn, ``δφ_i = κ r̄_i`` (r̄ the turn rate: the
+    yaw rate averaged over the reference's correlation time; κ = c·v/g for a fraction c of the
+    centripetal acceleration v·r missed). Constant over the log and moving with the motion,
+    it is not averaged away as (U4)'s processes are (a steady turn all through the log makes
+    it a constant bias, but in the vehicle's later straight running that bias is gone). It is
+    estimated from the residuals: with ``u_i = K_i,roll r̄_i`` and ``u⊥`` its part the fit's
+    columns J cannot take,
+
+        κ̂ = u⊥·r̂ / u⊥·u⊥,   σ_κ̂² = Σ_b (Σ_{i ∈ b} u⊥_i·r̂_i)² / (u⊥·u⊥)²             (U9)
+
+    (batch means as (U3)), combined with the stated prior κ ~ N(0, σ_κ0²) (``turn_tilt_s``)
+    where the motion cannot show it (a steady turn: u⊥ ≈ 0):
+    ``κ* = κ̂ σ_κ0² / (σ_κ0² + σ_κ̂²)``, ``σ*² = σ_κ0² σ_κ̂² / (σ_κ0² + σ_κ̂²)``, and
+    counted as a constant error of the regressors like the lag's:
+    ``M_turn = (κ*² + σ*²) L Lᵀ``, ``L = Σ_i J_iᵀ u_i``.
+
 (e) Terms held at the prior (the current calibration) are not known to PINNED: they carry that
     calibration's own error δs_h (its spread σ₀, the loose prior's), and the free terms follow
     it, ``δs_f = −A_ff⁻¹ A_fh δs_h``:
@@ -111,6 +141,10 @@ VERTICAL_DRIFT_S = 600.0  # ... on this time scale
 # (its σ as a fraction of the stated σ, its correlation time). A dual-antenna GPS's multipath
 # wanders over a minute; a gyrocompass's settling and speed errors over ten; an EKF fusing a
 # trusted yaw follows its gyro bias between fixes.
+# The tilt coupled to the turn (U9): its prior σ_κ0 = c·v/g for c = 5 % of the centripetal
+# acceleration missed at v = 5 m/s (ArduPilot SITL's EKF3, legs and turns: c ≈ 1 %).
+TURN_TILT_S = 0.05 * 5.0 / 9.81
+NOTHING_STATED_RAD = 0.005 * DEG  # slow reference errors stated below this: none (U8)
 YAW_WANDER = {"gps-yaw": (0.5, 60.0), "gyrocompass": (1.0, 600.0), "attitude": (1.0, 30.0),
               "none": (0.0, 0.0)}
 
@@ -134,6 +168,7 @@ class ReferenceErrors:
     yaw: tuple[GaussMarkov, ...] = ()
     bias_sigma_rad: float = 0.0  # constant roll/pitch bias: counted for the anomalies only
     lag_sigma_s: float = 0.0
+    turn_tilt_s: float = 0.0  # σ_κ0 of (U9)
 
     @classmethod
     def stated(cls, *, vertical_error_deg: float = VERTICAL_ERROR_DEG,
@@ -141,7 +176,8 @@ class ReferenceErrors:
                vertical_bias_deg: float = VERTICAL_BIAS_DEG,
                vertical_drift_deg: float = VERTICAL_DRIFT_DEG,
                drift_s: float = VERTICAL_DRIFT_S, yaw_source: str = "attitude",
-               yaw_error_deg: float = 0.1, lag_sigma_s: float = 0.0) -> "ReferenceErrors":
+               yaw_error_deg: float = 0.1, lag_sigma_s: float = 0.0,
+               turn_tilt_s: float = TURN_TILT_S) -> "ReferenceErrors":
         """From the user's figures; the yaw's wander by the reference's kind (YAW_WANDER)."""
         vertical = (GaussMarkov(vertical_error_deg * DEG, correlation_s),
                     GaussMarkov(vertical_drift_deg * DEG, drift_s, mean_removed=True))
@@ -149,7 +185,7 @@ class ReferenceErrors:
         yaw = () if yaw_source == "none" else (
             GaussMarkov(yaw_error_deg * DEG, 0.0),
             GaussMarkov(wander * yaw_error_deg * DEG, wander_s))
-        return cls(vertical, vertical, yaw, vertical_bias_deg * DEG, lag_sigma_s)
+        return cls(vertical, vertical, yaw, vertical_bias_deg * DEG, lag_sigma_s, turn_tilt_s)
 
     @property
     def vertical_sigma_deg(self) -> float:
@@ -184,6 +220,7 @@ class Honest:
     residual_correlation_s: float  # τ_r from the residuals
     batch_s: float  # the batch length of (U3)
     anomaly_covariance: Array | None = None  # with the constant bias counted (see (b))
+    reference_scale: float = 1.0  # s of (U8): the reference's slow errors, over the stated
 
     @property
     def inflation(self) -> float:
@@ -311,10 +348,56 @@ def positive_part(x: Array) -> Array:
     return (vecs * np.maximum(vals, 0.0)) @ vecs.T
 
 
+def reference_scale2(s: Sensitivities, errors: ReferenceErrors, white2: Array) -> float:
+    """s² of (U8): the residuals' slow variance over what the stated slow errors make."""
+    v = np.array([sum(g.sigma_rad ** 2 for g in axis
+                      if g.correlation_s > 0 and np.isfinite(g.correlation_s))
+                  for axis in (errors.roll, errors.pitch, errors.yaw)])
+    if np.sqrt(v.max()) < NOTHING_STATED_RAD:  # stated (near) perfect: an input, kept
+        return 1.0
+    stated = float(np.sum(s.by_angle ** 2 * v))
+    seen = float(np.sum(s.res ** 2) - len(s.res) * np.sum(white2))
+    return max(1.0, seen / stated)
+
+
+def turn_rate(axis: Array, yaw_rate: Array, window_s: float) -> Array:
+    """r̄ of (U9): the yaw rate (n,) averaged over ``window_s`` around each sample (on the time
+    axis): the waves' yaw oscillations cancel, a turn stays."""
+    order = np.argsort(axis, kind="stable")
+    t, r = axis[order], yaw_rate[order]
+    csum = np.r_[0.0, np.cumsum(r)]
+    lo = np.searchsorted(t, t - window_s / 2.0, "left")
+    hi = np.searchsorted(t, t + window_s / 2.0, "right")
+    out = np.empty_like(r)
+    out[order] = (csum[hi] - csum[lo]) / np.maximum(hi - lo, 1)
+    return out
+
+
+def turn_coupling_meat(s: Sensitivities, axis: Array, batch_s: float, window_s: float,
+                       prior_s: float = np.inf) -> tuple[Array, float]:
+    """M_turn (P, P) of (U9) and κ̂ (s), from the residuals and the prior σ_κ0 ``prior_s``."""
+    n, r, p = s.jac.shape
+    if s.rate is None or not np.any(s.rate[:, 2]) or prior_s <= 0.0:
+        return np.zeros((p, p)), 0.0
+    u = s.by_angle[:, :, 0] * turn_rate(axis, s.rate[:, 2], window_s)[:, None]  # (n, R)
+    jac = s.jac.reshape(n * r, p)
+    coef, *_ = np.linalg.lstsq(jac, u.reshape(-1), rcond=None)
+    u_perp = u - (jac @ coef).reshape(n, r)
+    uu = float(np.sum(u_perp ** 2))
+    if uu <= 0.0:
+        return np.zeros((p, p)), 0.0
+    kappa = float(np.sum(u_perp * s.res)) / uu
+    _, sums, _ = _bin_sums(axis, batch_s, np.sum(u_perp * s.res, axis=1)[:, None])
+    var = float(np.sum(sums ** 2)) / uu ** 2
+    shrink = 1.0 if not np.isfinite(prior_s) else prior_s ** 2 / (prior_s ** 2 + var)
+    lever = (jac.T @ u.reshape(-1)) * s.thin
+    return ((shrink * kappa) ** 2 + shrink * var) * np.outer(lever, lever), kappa
+
+
 def score_covariance(s: Sensitivities, errors: ReferenceErrors
-                     ) -> tuple[Array, Array, float, float]:
-    """M of (U5), and the one with the constant bias counted too (the anomalies'), τ_r and the
-    batch length of (U3)."""
+                     ) -> tuple[Array, Array, float, float, float]:
+    """M of (U5), and the one with the constant bias counted too (the anomalies'), τ_r, the
+    batch length of (U3) and s² of (U8)."""
     p = s.jac.shape[2]
     longest = max([g.correlation_s for axis in (errors.roll, errors.pitch, errors.yaw)
                    for g in axis if np.isfinite(g.correlation_s)] + [ACF_REACH_S])
@@ -323,6 +406,7 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
     jw = (s.jac * np.sqrt(sw2)[None, :, None]).reshape(-1, p)
     white_thin = jw.T @ jw
     m_model = s.thin * white_thin
+    scale2 = reference_scale2(s, errors, sw2)
     d = np.matmul(s.jac.transpose(0, 2, 1), s.by_angle)  # (n, P, 3): J_iᵀ K_i
     groups: dict[tuple[float, bool], list[tuple[int, float]]] = {}
     for c, processes in enumerate((errors.roll, errors.pitch, errors.yaw)):
@@ -335,9 +419,10 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
         both = process_meat(axis, d[:, :, cs].reshape(len(d), -1),
                             GaussMarkov(1.0, tau, removed), s.thin)
         k = len(cs)
+        slow = scale2 if tau > 0 and np.isfinite(tau) else 1.0  # (U8)
         for c, sigma in members:
             at = cs.index(c)
-            m_model += sigma ** 2 * both[at::k, at::k]  # angles' errors are independent
+            m_model += slow * sigma ** 2 * both[at::k, at::k]  # angles' errors independent
     if errors.lag_sigma_s > 0 and s.rate is not None:
         lag = np.matmul(d, s.rate[:, :, None])[:, :, 0].sum(axis=0) * s.thin
         m_model += errors.lag_sigma_s ** 2 * np.outer(lag, lag)
@@ -349,17 +434,21 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
     g = np.matmul(s.jac.transpose(0, 2, 1), s.res[:, :, None])[:, :, 0]
     _, sums, _ = _bin_sums(axis, batch, g)
     m_data = s.thin ** 2 * (sums.T @ sums) - (s.thin ** 2 - s.thin) * white_thin
+    turn, _ = turn_coupling_meat(s, axis, batch, max(
+        [g.correlation_s for g in errors.roll if 0 < g.correlation_s < VERTICAL_DRIFT_S]
+        + [REFERENCE_CORRELATION_S]), errors.turn_tilt_s)
+    m_model = m_model + turn  # (U9)
     scale = np.sqrt(np.maximum(np.diag(m_model), 1e-300))
     excess = positive_part((m_data - m_model) / np.outer(scale, scale)) * np.outer(scale, scale)
     meat = m_model + excess  # (U5)
-    beta = eiv_bias(s, errors)
+    beta = eiv_bias(s, errors, scale2)
     meat = meat + np.outer(beta, beta)  # (U7): A⁻¹ of it is the bias's β βᵀ
     bias = np.zeros((p, p))
     if errors.bias_sigma_rad > 0:
         for c in (0, 1):
             bias += process_meat(axis, d[:, :, c], GaussMarkov(errors.bias_sigma_rad, np.inf),
                                  s.thin)
-    return meat, meat + bias, tau_r, batch
+    return meat, meat + bias, tau_r, batch, scale2
 
 
 def eiv_score(jac: Array, by_angle: Array, jac_by_angle: Array, curvature: Array) -> Array:
@@ -370,13 +459,14 @@ def eiv_score(jac: Array, by_angle: Array, jac_by_angle: Array, curvature: Array
     return first + 0.5 * jac.reshape(n * r, p).T @ curvature.reshape(n * r, 3)
 
 
-def eiv_bias(s: Sensitivities, errors: ReferenceErrors) -> Array:
-    """E g (P,) of (U7): what the reference's random errors shift the score by on average."""
+def eiv_bias(s: Sensitivities, errors: ReferenceErrors, slow_scale2: float = 1.0) -> Array:
+    """E g (P,) of (U7): what the reference's random errors shift the score by on average
+    (the slow processes' variance at ``slow_scale2`` times the stated, (U8))."""
     p = s.jac.shape[2]
     if s.eiv_score is None:
         return np.zeros(p)
-    v = np.array([sum(g.sigma_rad ** 2 for g in axis)
-                  for axis in (errors.roll, errors.pitch, errors.yaw)])
+    v = np.array([sum(g.sigma_rad ** 2 * (slow_scale2 if 0 < g.correlation_s < np.inf else 1.0)
+                      for g in axis) for axis in (errors.roll, errors.pitch, errors.yaw)])
     return s.eiv_score @ v * s.thin
 
 
@@ -417,11 +507,11 @@ def _pinv(m: Array) -> Array:
 def honest(s: Sensitivities, errors: ReferenceErrors, info: Array,
            prior_precision: Array | None = None, prior_spread: Array | None = None) -> Honest:
     """The honest covariance (U2)-(U6) of a fit at its solution."""
-    meat, with_bias, tau_r, batch = score_covariance(s, errors)
+    meat, with_bias, tau_r, batch, scale2 = score_covariance(s, errors)
     cov = sandwich(info, meat, prior_precision, prior_spread)
     anomaly = sandwich(info, with_bias, prior_precision, prior_spread) \
         if errors.bias_sigma_rad > 0 else cov
-    return Honest(cov, _pinv(info), tau_r, batch, anomaly)
+    return Honest(cov, _pinv(info), tau_r, batch, anomaly, float(np.sqrt(scale2)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -506,5 +596,6 @@ def thin_rows(n: int, limit: int = HONEST_SAMPLES) -> tuple[NDArray[np.intp], fl
 
 __all__ = ["GaussMarkov", "Honest", "Motion", "ReferenceErrors", "Sensitivities",
            "attitude_derivatives", "attitude_rate", "eiv_score", "honest", "linear_fit_honest",
-           "process_meat", "residual_correlation_s", "sandwich", "score_covariance",
+           "process_meat", "reference_scale2", "residual_correlation_s", "sandwich",
+           "score_covariance",
            "thin_rows"]

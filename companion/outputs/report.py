@@ -62,10 +62,12 @@ def _compass_json(r: CompassResult) -> dict[str, Any]:
             "lag_s": _num(r.samples.lag.lag_s, 4) if r.samples.lag else 0.0,
             "lag_sigma_s": _num(r.samples.lag.sigma_s, 4) if r.samples.lag else None,
             # the honest covariance (estimation/uncertainty.py): the residuals' correlation
-            # time, and how much its variances exceed white independent samples' (on average)
+            # time, how much its variances exceed white independent samples' (on average),
+            # and how much larger the reference's slow errors look than stated (U8)
             "residual_correlation_s": _num(f.honest.residual_correlation_s, 2)
             if f.honest else None,
             "variance_inflation": _num(f.honest.inflation, 1) if f.honest else None,
+            "reference_error_scale": _num(f.honest.reference_scale, 2) if f.honest else None,
         },
         "observability": {
             "predicted_heading_error_deg": _num(o.predicted_heading_error_deg, 4),

@@ -44,16 +44,26 @@ class Errors:
     yaw_noise_deg: float = 0.1
     yaw_wander_deg: float = 0.05
     yaw_wander_tau_s: float = 60.0
+    turn_coupling_s: float = 0.0  # roll error per rad/s of turn (a missed centripetal share)
+
+    def scaled(self, k: float) -> "Errors":
+        """The random errors (not the biases) ``k`` times larger."""
+        return Errors(self.roll_sigma_deg * k, self.pitch_sigma_deg * k, self.tau_s,
+                      self.roll_bias_deg, self.pitch_bias_deg, self.drift_deg * k,
+                      self.drift_tau_s, self.yaw_noise_deg * k, self.yaw_wander_deg * k,
+                      self.yaw_wander_tau_s, self.turn_coupling_s)
 
 
 def ship(n: int = 36000, hz: float = 20.0, roll_deg: float = 6.7, pitch_deg: float = 3.0,
          turn_deg: float = 360.0, yaw0_deg: float = 30.0, lat_deg: float = 47.0,
          noise_mG: float = 1.5, errors: Errors = Errors(), seed: int = 0,
          truth: PoissonModel = TRUTH, yaw_wander_true_deg: float = 0.0,
-         index: int = 1, inclination_anomaly_deg: float = 0.0) -> tuple[CompassSamples, dict]:
+         index: int = 1, inclination_anomaly_deg: float = 0.0,
+         straight_fraction: float = 0.0) -> tuple[CompassSamples, dict]:
     """Aligned samples (the reference attitude carrying ``errors``) and the truth; the ship
     sails in the chart's field turned by ``inclination_anomaly_deg`` (the samples carry the
-    chart's)."""
+    chart's). The turn at a steady rate, after and before straight legs of
+    ``straight_fraction`` of the time each."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) / hz
     ph = rng.uniform(0, 2 * np.pi, 4)
@@ -61,7 +71,11 @@ def ship(n: int = 36000, hz: float = 20.0, roll_deg: float = 6.7, pitch_deg: flo
         0.65 + 0.35 * np.sin(2 * np.pi * t / 47.0 + ph[1]))
     pitch = np.radians(pitch_deg) * np.sin(2 * np.pi * t / 5.3 + ph[2]) * (
         0.7 + 0.3 * np.sin(2 * np.pi * t / 31.0 + ph[3]))
-    yaw = np.radians(yaw0_deg + turn_deg * t / t[-1]
+    leg = straight_fraction * t[-1]
+    turned = np.clip((t - leg) / (t[-1] - 2 * leg), 0.0, 1.0)
+    turn_rate = np.where((t > leg) & (t < t[-1] - leg), np.radians(turn_deg) / (t[-1] - 2 * leg),
+                         0.0)
+    yaw = np.radians(yaw0_deg + turn_deg * turned
                      + yaw_wander_true_deg * np.sin(2 * np.pi * t / 90.0))
     ned = geomag.earth_field(lat_deg, 10.0, 0.0, 2026.5).ned_mG
     local = geomag.apply_anomaly(ned[None, :], 0.0, inclination_anomaly_deg, 0.0)[0]
@@ -70,7 +84,7 @@ def ship(n: int = 36000, hz: float = 20.0, roll_deg: float = 6.7, pitch_deg: flo
     e = errors
     ref_roll = roll + np.radians(e.roll_bias_deg) + gauss_markov(rng, t, e.roll_sigma_deg,
                                                                  e.tau_s) \
-        + gauss_markov(rng, t, e.drift_deg, e.drift_tau_s)
+        + gauss_markov(rng, t, e.drift_deg, e.drift_tau_s) + e.turn_coupling_s * turn_rate
     ref_pitch = pitch + np.radians(e.pitch_bias_deg) + gauss_markov(rng, t, e.pitch_sigma_deg,
                                                                     e.tau_s) \
         + gauss_markov(rng, t, e.drift_deg, e.drift_tau_s)
