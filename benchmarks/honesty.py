@@ -140,6 +140,7 @@ def run_case(seed: int) -> Case:
     from companion.pipeline import Settings, calibrate
     from companion.sources import LogError
     from companion.estimation.fit import FitError
+    from companion.insufficient import Insufficient
     from companion.sources.read import read_log
     from sitl import generate_tlog
 
@@ -151,6 +152,9 @@ def run_case(seed: int) -> Case:
         truth = generate_tlog(sc, tlog, sc.duration_s, seed=seed)
         try:
             cal = calibrate(read_log(tlog), Settings())
+        except Insufficient as exc:  # refused (exit 3) before any prediction
+            return dataclasses.replace(case, status="insufficient", error=str(exc),
+                                       seconds=time.perf_counter() - start)
         except (LogError, FitError) as exc:
             return dataclasses.replace(case, status="error", error=str(exc),
                                        seconds=time.perf_counter() - start)

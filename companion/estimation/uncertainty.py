@@ -71,7 +71,8 @@ cannot show (absorbed by the fit) counts too.
         s² = max(1, Σ_i Σ_r (r̂_ir² − σ_w,r²) / Σ_i Σ_r Σ_c K_irc² σ_c²)                 (U8)
 
     and the slow processes of (U4) and the bias of (U7) are counted at s² times their stated
-    variance. Never below the stated (the fit absorbs part of the errors, and a quiet residual
+    variance, each process's correlation time at least the residuals' own τ_r of (a) (a
+    slower wander than stated averages out more slowly). Never below the stated (the fit absorbs part of the errors, and a quiet residual
     does not prove a good reference); above it whatever makes the residuals vary slowly (the
     reference, or the magnetometer's own drift) is taken to move the fit as a reference error
     would. ``Honest.reference_scale`` reports s.
@@ -414,10 +415,12 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
             if proc.sigma_rad > 0:
                 groups.setdefault((proc.correlation_s, proc.mean_removed), []).append(
                     (c, proc.sigma_rad))
+    tau_r = residual_correlation_s(axis, s.res)
     for (tau, removed), members in groups.items():  # angles sharing a process: one binning
         cs = sorted({c for c, _ in members})
+        seen = max(tau, tau_r) if 0 < tau < np.inf and not removed else tau  # (U8)
         both = process_meat(axis, d[:, :, cs].reshape(len(d), -1),
-                            GaussMarkov(1.0, tau, removed), s.thin)
+                            GaussMarkov(1.0, seen, removed), s.thin)
         k = len(cs)
         slow = scale2 if tau > 0 and np.isfinite(tau) else 1.0  # (U8)
         for c, sigma in members:
@@ -427,7 +430,6 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
         lag = np.matmul(d, s.rate[:, :, None])[:, :, 0].sum(axis=0) * s.thin
         m_model += errors.lag_sigma_s ** 2 * np.outer(lag, lag)
     # (U3): batch means of the residuals' score
-    tau_r = residual_correlation_s(axis, s.res)
     span = float(axis.max() - axis.min()) if len(axis) else 0.0
     batch = max(BATCH_TAUS * tau_r, MIN_BATCH_S)
     batch = max(min(batch, span / MIN_BATCHES), 1e-3)
