@@ -71,8 +71,8 @@ cannot show (absorbed by the fit) counts too.
         s² = max(1, Σ_i Σ_r (r̂_ir² − σ_w,r²) / Σ_i Σ_r Σ_c K_irc² σ_c²)                 (U8)
 
     and the slow processes of (U4) and the bias of (U7) are counted at s² times their stated
-    variance, each process's correlation time at least the residuals' own τ_r of (a) (a
-    slower wander than stated averages out more slowly). Never below the stated (the fit absorbs part of the errors, and a quiet residual
+    variance: the stated, and the excess (s² − 1) correlated at least as long as the residuals
+    (τ_r of (a): a slower wander than stated averages out more slowly). Never below the stated (the fit absorbs part of the errors, and a quiet residual
     does not prove a good reference); above it whatever makes the residuals vary slowly (the
     reference, or the magnetometer's own drift) is taken to move the fit as a reference error
     would. ``Honest.reference_scale`` reports s.
@@ -418,14 +418,15 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
     tau_r = residual_correlation_s(axis, s.res)
     for (tau, removed), members in groups.items():  # angles sharing a process: one binning
         cs = sorted({c for c, _ in members})
-        seen = max(tau, tau_r) if 0 < tau < np.inf and not removed else tau  # (U8)
-        both = process_meat(axis, d[:, :, cs].reshape(len(d), -1),
-                            GaussMarkov(1.0, seen, removed), s.thin)
+        sens = d[:, :, cs].reshape(len(d), -1)
+        both = process_meat(axis, sens, GaussMarkov(1.0, tau, removed), s.thin)
+        if scale2 > 1.0 and 0 < tau < np.inf:  # (U8): the excess, as slow as the residuals
+            both = both + (scale2 - 1.0) * (both if removed or tau_r <= tau else process_meat(
+                axis, sens, GaussMarkov(1.0, tau_r, removed), s.thin))
         k = len(cs)
-        slow = scale2 if tau > 0 and np.isfinite(tau) else 1.0  # (U8)
         for c, sigma in members:
             at = cs.index(c)
-            m_model += slow * sigma ** 2 * both[at::k, at::k]  # angles' errors independent
+            m_model += sigma ** 2 * both[at::k, at::k]  # angles' errors are independent
     if errors.lag_sigma_s > 0 and s.rate is not None:
         lag = np.matmul(d, s.rate[:, :, None])[:, :, 0].sum(axis=0) * s.thin
         m_model += errors.lag_sigma_s ** 2 * np.outer(lag, lag)
