@@ -13,8 +13,9 @@ from pathlib import Path
 from companion import __version__
 from companion.ardupilot import ParamError
 from companion.estimation.fit import FitError
-from companion.estimation.uncertainty import (REFERENCE_CORRELATION_S, VERTICAL_BIAS_DEG,
-                                              VERTICAL_DRIFT_DEG, VERTICAL_ERROR_DEG)
+from companion.estimation.uncertainty import (HEADING_LAG_SIGMA_S, REFERENCE_CORRELATION_S,
+                                              VERTICAL_BIAS_DEG, VERTICAL_DRIFT_DEG,
+                                              VERTICAL_ERROR_DEG)
 from companion.geomag import GeomagError
 from companion.insufficient import Insufficient
 from companion.pipeline import Settings
@@ -131,6 +132,11 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
                    help="σ of the true-heading reference per sample (white; its slow wander "
                         "is the reference kind's), for the fit's and the measured declination's "
                         "error (default 0.1)")
+    g.add_argument("--reference-lag-s", type=_non_negative,
+                   default=HEADING_LAG_SIGMA_S,
+                   help="σ of the heading reference's timing error (its latency is assumed, not "
+                        "measured: ArduPilot dates a GPS yaw by the driver's stated lag); on a "
+                        "turn the heading is off by the rate of turn times it (default %(default)s)")
     g.add_argument("--position", type=_position, metavar="LAT,LON",
                    help="position for the field model, instead of the log's GPS (needed when "
                         "the log has no GPS fix, home or EKF origin)")
@@ -150,6 +156,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
                     decimal_year=args.date, reference=args.reference, lag_s=args.lag_s,
                     local_field=args.local_field, known_scale=args.known_scale,
                     reference_heading_error_deg=args.reference_error_deg,
+                    reference_heading_lag_s=args.reference_lag_s,
                     force_external=args.force_external, set_primary=args.set_primary,
                     write_declination=args.write_declination)
 

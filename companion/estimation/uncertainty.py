@@ -51,6 +51,10 @@ They are not; what goes into M:
 (d) The lag between magnetometer and attitude: its estimate's σ_τ, a constant error, moves the
     residuals by ``−K_i ȧ_i δτ`` (ȧ the attitude's rate): ``M_lag = σ_τ² L Lᵀ``,
     ``L = Σ_i J_iᵀ K_i ȧ_i``.
+    The heading reference's own timing error δτ_ψ (HEADING_LAG_SIGMA_S: its latency is
+    assumed, not measured) moves the yaw alone, ``δψ_i = ψ̇_i δτ_ψ``: ``M_ψlag = σ_τψ² L_ψ L_ψᵀ``,
+    ``L_ψ = Σ_i J_iᵀ K_iψ ψ̇_i``. On a steady turn it is a constant heading error, which the
+    estimated lag (from the rolling) cannot see and the soft iron's rotation absorbs.
 
 The model-based part ``M_model = M_white + M_ref + M_lag`` (M_white: the residuals' white part,
 whose level σ_w is estimated from successive differences, which the slow errors hardly reach)
@@ -148,6 +152,15 @@ TURN_TILT_S = 0.05 * 5.0 / 9.81
 NOTHING_STATED_RAD = 0.005 * DEG  # slow reference errors stated below this: none (U8)
 YAW_WANDER = {"gps-yaw": (0.5, 60.0), "gyrocompass": (1.0, 600.0), "attitude": (1.0, 30.0),
               "none": (0.0, 0.0)}
+# The heading reference's timing: a heading is dated by an assumed latency, not a measured one.
+# ArduPilot's EKF dates a GPS yaw by the receipt time less the driver's stated lag
+# (AP_GPS::gps_yaw_deg: NMEA 0.2 s, u-blox 0.22 s, SBF 0.08 s, Unicore 0.14 s; GPSn_DELAY_MS
+# overrides it), whatever the receiver's true latency (SITL's GPS is 0.1 s late,
+# SIM_GPS1_LAG_MS, against NMEA's 0.2 s: ATTITUDE.yaw leads the truth by 0.13 s in a turn,
+# benchmarks/sitl_study.py). A GPS_RAW_INT.yaw or gyrocompass heading stamped by its message
+# is late by the receiver's whole latency. Its error δτ is constant: the heading is off by
+# ψ̇ δτ, a constant rotation on a steady turn, which the fit cannot tell from the soft iron's.
+HEADING_LAG_SIGMA_S = 0.1  # σ of δτ; the assumed lags span 0.08-0.22 s
 
 
 @dataclass(frozen=True)
@@ -170,6 +183,7 @@ class ReferenceErrors:
     bias_sigma_rad: float = 0.0  # constant roll/pitch bias: counted for the anomalies only
     lag_sigma_s: float = 0.0
     turn_tilt_s: float = 0.0  # σ_κ0 of (U9)
+    heading_lag_sigma_s: float = 0.0  # the yaw's own timing error (constant), see (d)
 
     @classmethod
     def stated(cls, *, vertical_error_deg: float = VERTICAL_ERROR_DEG,
@@ -178,7 +192,8 @@ class ReferenceErrors:
                vertical_drift_deg: float = VERTICAL_DRIFT_DEG,
                drift_s: float = VERTICAL_DRIFT_S, yaw_source: str = "attitude",
                yaw_error_deg: float = 0.1, lag_sigma_s: float = 0.0,
-               turn_tilt_s: float = TURN_TILT_S) -> "ReferenceErrors":
+               turn_tilt_s: float = TURN_TILT_S,
+               heading_lag_sigma_s: float = HEADING_LAG_SIGMA_S) -> "ReferenceErrors":
         """From the user's figures; the yaw's wander by the reference's kind (YAW_WANDER)."""
         vertical = (GaussMarkov(vertical_error_deg * DEG, correlation_s),
                     GaussMarkov(vertical_drift_deg * DEG, drift_s, mean_removed=True))
@@ -186,7 +201,8 @@ class ReferenceErrors:
         yaw = () if yaw_source == "none" else (
             GaussMarkov(yaw_error_deg * DEG, 0.0),
             GaussMarkov(wander * yaw_error_deg * DEG, wander_s))
-        return cls(vertical, vertical, yaw, vertical_bias_deg * DEG, lag_sigma_s, turn_tilt_s)
+        return cls(vertical, vertical, yaw, vertical_bias_deg * DEG, lag_sigma_s, turn_tilt_s,
+                   0.0 if yaw_source == "none" else heading_lag_sigma_s)
 
     @property
     def vertical_sigma_deg(self) -> float:
@@ -429,6 +445,9 @@ def score_covariance(s: Sensitivities, errors: ReferenceErrors
     if errors.lag_sigma_s > 0 and s.rate is not None:
         lag = np.matmul(d, s.rate[:, :, None])[:, :, 0].sum(axis=0) * s.thin
         m_model += errors.lag_sigma_s ** 2 * np.outer(lag, lag)
+    if errors.heading_lag_sigma_s > 0 and s.rate is not None:  # the yaw alone: d_i ψ̇_i
+        lag = (d[:, :, 2] * s.rate[:, 2:3]).sum(axis=0) * s.thin
+        m_model += errors.heading_lag_sigma_s ** 2 * np.outer(lag, lag)
     # (U3): batch means of the residuals' score
     span = float(axis.max() - axis.min()) if len(axis) else 0.0
     batch = max(BATCH_TAUS * tau_r, MIN_BATCH_S)
@@ -585,7 +604,9 @@ def attitude_rate(motion: Motion, idx: NDArray[np.intp]) -> Array:
     dt = m.t_s[hi] - m.t_s[lo]
     ok = (m.boot[hi] == m.boot[lo]) & (dt > 0) & (dt < 2 * MAX_STEP_S) & (hi > lo)
     rpy = np.stack([m.roll_rad, m.pitch_rad, m.yaw_rad], axis=1)
-    rate = np.where(ok[:, None], (rpy[hi] - rpy[lo]) / np.where(ok, dt, 1.0)[:, None], 0.0)
+    step = rpy[hi] - rpy[lo]
+    step[:, 2] = np.angle(np.exp(1j * step[:, 2]))  # across ±180°: the short way
+    rate = np.where(ok[:, None], step / np.where(ok, dt, 1.0)[:, None], 0.0)
     return np.nan_to_num(rate)  # no yaw (the yaw-free solve): no yaw rate
 
 
