@@ -22,6 +22,7 @@ import argparse
 import asyncio
 import json
 import math
+import shutil
 import sys
 import tempfile
 import time
@@ -47,6 +48,7 @@ LOGGED_PARAMS = ([f"COMPASS_{p}{n}_{a}" for p in ("OFS", "DIA", "ODI") for n in 
                  + [f"SIM_MAG1_{p}_{a}" for p in ("OFS", "DIA", "ODI") for a in "XYZ"]
                  + ["SIM_WAVE_ENABLE", "SIM_WAVE_AMP", "SIM_WAVE_LENGTH", "SIM_WAVE_DIR",
                     "SIM_WAVE_SPEED"])
+KEPT = ("PARAM_VALUE", "HEARTBEAT", "STATUSTEXT", "HOME_POSITION", "GPS_GLOBAL_ORIGIN")
 CALM = {"SIM_WAVE_ENABLE": 0.0}
 HEAD_SEA = {**ap.WAVES, "SIM_WAVE_DIR": 0.0}  # pitching
 BEAM_SEA = {**ap.WAVES, "SIM_WAVE_DIR": 90.0}  # rolling
@@ -57,6 +59,14 @@ GPS_YAW = {"GPS1_TYPE": 5.0, "SIM_GPS1_TYPE": 5.0, "SIM_GPS1_HDG": 1.0, "GPS_AUT
            "EK3_SRC1_YAW": 3.0}  # NMEA with HDT: GPS_RAW_INT.yaw (Rover GPSForYaw autotest)
 
 
+# SITL's GPS is SIM_GPS1_LAG_MS = 100 ms late; ArduPilot's EKF dates its yaw by the NMEA
+# driver's assumed 200 ms (AP_GPS::gps_yaw_deg): set to 200 the two agree (the cause check).
+GPS_YAW_LAG_MATCHED = {**GPS_YAW, "SIM_GPS1_LAG_MS": 200.0}
+SETTLE_S = 30.0  # driven before the log starts: the EKF's yaw has converged (a GPS yaw is taken
+# over from the compass's in the first ~15 s, 24° off at first), as a companion joining a
+# running vehicle sees it
+
+
 @dataclass(frozen=True)
 class Case:
     name: str
@@ -64,6 +74,9 @@ class Case:
     errors: dict[str, float]
     steer: tuple[int, ...]  # RC channel 1 per leg (1500 straight), legs of equal length
     extra: dict[str, float] = field(default_factory=dict)  # needing a reboot (GPS type)
+    span_s: float | None = None  # simulated seconds logged (None: --span-s)
+    settle_s: float = 0.0  # simulated seconds driven before the log starts
+    streams: tuple[str, ...] = tuple(STREAMS_HZ)  # fewer for a small committed log
 
 
 CASES = (
@@ -73,16 +86,43 @@ CASES = (
     Case("straight_beam_sea", BEAM_SEA, ap.injected_errors(), (1500,)),
     Case("legs_big_soft_iron", ap.WAVES, BIG_SOFT_IRON, (1500, 1700, 1500, 1300)),
     Case("circles_gps_yaw", ap.WAVES, ap.injected_errors(), (1620,), GPS_YAW),
+    # committed for tests/test_sitl_study.py: a slow turn (a ship's rate) long enough to be
+    # accepted, without SCALED_IMU3 (compass 3 is exact like 2) to stay small
+    Case("slow_turn_gps_yaw", ap.WAVES, ap.injected_errors(), (1540,), GPS_YAW, 200.0,
+         SETTLE_S, ("RAW_IMU", "SCALED_IMU2", "ATTITUDE", "SIMSTATE", "GPS_RAW_INT",
+                    "SYSTEM_TIME")),
+)
+LONG_S = 480.0
+# The study's longer logs (benchmarks/sitl_study.py records them into .cache/sitl-logs when
+# absent): heading programmes, sea states, injected errors, GPS yaw and yaw-free
+LONG_CASES = (
+    Case("long_circles_moderate_sea", ap.WAVES, ap.injected_errors(), (1620,), {}, LONG_S,
+         SETTLE_S),
+    Case("long_circles_calm", CALM, ap.injected_errors(), (1620,), {}, LONG_S, SETTLE_S),
+    Case("long_legs_beam_sea", BEAM_SEA, ap.injected_errors(), (1500, 1620, 1500, 1380), {},
+         LONG_S, SETTLE_S),
+    Case("long_legs_big_soft_iron", ap.WAVES, BIG_SOFT_IRON, (1500, 1700, 1500, 1300), {},
+         LONG_S, SETTLE_S),
+    Case("long_circles_gps_yaw", ap.WAVES, ap.injected_errors(), (1620,), GPS_YAW, LONG_S,
+         SETTLE_S),
+    Case("long_circles_gps_yaw_lag_matched", ap.WAVES, ap.injected_errors(), (1620,),
+         GPS_YAW_LAG_MATCHED, LONG_S, SETTLE_S),
+    Case("long_slow_turn_gps_yaw", ap.WAVES, ap.injected_errors(), (1540,), GPS_YAW, LONG_S,
+         SETTLE_S),
+    Case("long_legs_gps_yaw_beam_sea", BEAM_SEA, BIG_SOFT_IRON, (1500, 1560, 1500, 1440),
+         GPS_YAW, LONG_S, SETTLE_S),
 )
 
 
 class Recorder:
     """Every message of the ground station's link into a tlog, on the simulator's UNIX clock."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, only: set[str] | None = None) -> None:
         self.fh = open(path, "wb")  # noqa: SIM115 (closed by close())
+        self.only = only  # the kinds written (None: all)
         self.offset_s: float | None = None  # UNIX - boot, from SYSTEM_TIME
         self.boot_s = 0.0
+        self.start_s = math.inf  # nothing but PARAM_VALUE is written before this boot time
         self.count = 0
 
     def add(self, msg) -> None:
@@ -96,6 +136,10 @@ class Recorder:
             self.boot_s = max(self.boot_s, msg.time_usec * 1e-6)
         if self.offset_s is None:
             return  # no clock yet: nothing can be placed
+        if self.boot_s < self.start_s and kind != "PARAM_VALUE":
+            return  # settling
+        if self.only is not None and kind not in self.only:
+            return
         self.fh.write(TLOG_STAMP.pack(round((self.offset_s + self.boot_s) * 1e6))
                       + bytes(msg.get_msgbuf()))
         self.count += 1
@@ -104,9 +148,21 @@ class Recorder:
         self.fh.close()
 
 
-async def record_case(case: Case, out: Path, span_s: float, speedup: float) -> dict:
-    with tempfile.TemporaryDirectory() as work, \
-            ap.ArduPilotSitl.start(Path(work), speedup=speedup) as sitl:
+async def record_case(case: Case, out: Path, span_s: float, speedup: float,
+                      dataflash: bool = False) -> dict:
+    span_s = case.span_s or span_s
+    with tempfile.TemporaryDirectory() as work:
+        info = await _record(case, out, span_s, speedup, Path(work))
+        if dataflash:  # SITL's own log (SIM: the truth, ATT, MAG), beside the tlog
+            logs = sorted((Path(work) / "logs").glob("*.BIN"))
+            if logs:
+                shutil.copy(logs[-1], out / f"{case.name}.BIN")
+    (out / f"{case.name}.json").write_text(json.dumps(info, indent=2) + "\n")
+    return info
+
+
+async def _record(case: Case, out: Path, span_s: float, speedup: float, work: Path) -> dict:
+    with ap.ArduPilotSitl.start(work, speedup=speedup) as sitl:
         async with ap.Gcs(sitl) as gcs:
             if case.extra:
                 await gcs.set_params(case.extra)
@@ -115,11 +171,13 @@ async def record_case(case: Case, out: Path, span_s: float, speedup: float) -> d
                 await gcs.link.wait_heartbeat(60.0)
                 await asyncio.sleep(1.0)
                 await gcs.link.wait_vehicle(60.0)
-            await gcs.link.request_streams(STREAMS_HZ, timeout_s=2.0, retries=5)
+            await gcs.link.request_streams({k: STREAMS_HZ[k] for k in case.streams},
+                                           timeout_s=2.0, retries=5)
             await gcs.set_params({"ARMING_CHECK": 0.0, **case.sea, **case.errors})
             await gcs.wait_gps()
             tlog = out / f"{case.name}.tlog"
-            rec = Recorder(tlog)
+            small = case.streams != tuple(STREAMS_HZ)  # a small log: what the study reads
+            rec = Recorder(tlog, {*case.streams, *KEPT} if small else None)
             with gcs.link.subscribe(maxsize=200000) as box:
                 async def pump() -> None:
                     while True:
@@ -130,6 +188,10 @@ async def record_case(case: Case, out: Path, span_s: float, speedup: float) -> d
                         await asyncio.sleep(0.1)
                     params = await gcs.read(LOGGED_PARAMS)  # into the log as PARAM_VALUE
                     await gcs.arm()
+                    gcs.drive(steer=case.steer[0])
+                    rec.start_s = rec.boot_s + case.settle_s
+                    while rec.boot_s < rec.start_s:
+                        await asyncio.sleep(0.1)
                     leg_s = span_s / len(case.steer)
                     start = rec.boot_s
                     for k, steer in enumerate(case.steer):
@@ -140,14 +202,13 @@ async def record_case(case: Case, out: Path, span_s: float, speedup: float) -> d
                 finally:
                     task.cancel()
                     rec.close()
-    info = {"case": case.name, "tlog": tlog.name, "span_s": span_s, "speedup": speedup,
+    return {"case": case.name, "tlog": tlog.name, "span_s": span_s, "speedup": speedup,
+            "settle_s": case.settle_s, "streams": list(case.streams),
             "sea": case.sea, "injected": case.errors, "extra": case.extra,
             "steer_legs": list(case.steer), "params_at_start": params,
             "declination_deg": math.degrees(params.get("COMPASS_DEC", math.nan)),
             "messages": rec.count, "bytes": tlog.stat().st_size,
             "note": "truth: SIMSTATE in the log; the exact correction is COMPASS_* = SIM_MAG1_*"}
-    (out / f"{case.name}.json").write_text(json.dumps(info, indent=2) + "\n")
-    return info
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,18 +216,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "tests" / "data" / "sitl")
     p.add_argument("--span-s", type=float, default=120.0, help="simulated seconds per case")
     p.add_argument("--speedup", type=float, default=10.0)
-    p.add_argument("--case", action="append", help="only these (default: all)")
+    p.add_argument("--case", action="append", help="only these (default: the committed ones)")
+    p.add_argument("--long", action="store_true",
+                   help="the study's long cases (LONG_CASES) instead of the committed ones")
+    p.add_argument("--dataflash", action="store_true", help="keep SITL's DataFlash log too")
     args = p.parse_args(argv)
     why = ap.unavailable()
     if why:
         print(f"record_sitl: {why}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    for case in CASES:
+    for case in LONG_CASES if args.long else CASES:
         if args.case and case.name not in args.case:
             continue
         t0 = time.monotonic()
-        info = asyncio.run(record_case(case, args.out, args.span_s, args.speedup))
+        info = asyncio.run(record_case(case, args.out, args.span_s, args.speedup,
+                                       args.dataflash))
         print(f"{case.name}: {info['messages']} messages, {info['bytes'] / 1e6:.2f} MB, "
               f"{time.monotonic() - t0:.0f} s wall")
     return 0

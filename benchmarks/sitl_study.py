@@ -14,7 +14,17 @@ compass's: in these logs its mean differs from run to run, roll −0.06..+0.17°
 it into the next.) Scored as the companion compensates it, and as the vehicle does with the
 parameters proposed. An exact compass must be left as it is.
 
-    .venv/bin/python benchmarks/sitl_study.py [DIR]
+The longer logs of the study (benchmarks/record_sitl.py LONG_CASES: several minutes of
+simulated time, too large to commit) are recorded into .cache/sitl-logs when absent and SITL is
+there (about a minute of wall time each at speedup 10). Beside each log with a trusted heading,
+its EKF yaw against the truth: the median of ATTITUDE.yaw − SIMSTATE.yaw and of the yaw rate
+(SIMSTATE is sent beside the ATTITUDE of the same loop; roll and pitch line up with it at 0 s
+lag). SITL's GPS is 0.1 s late (SIM_GPS1_LAG_MS) and the EKF dates its yaw 0.2 s back (the NMEA
+driver's lag): in a turn the EKF yaw leads, the heading reference's own timing error, which the
+prediction counts as a stated σ (uncertainty.HEADING_LAG_SIGMA_S); the lag-matched case
+(SIM_GPS1_LAG_MS = 200) is the check of that cause.
+
+    .venv/bin/python benchmarks/sitl_study.py [DIR ...] [--no-record]
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from companion import ardupilot  # noqa: E402
 from companion.model import PoissonModel  # noqa: E402
@@ -37,6 +48,8 @@ from companion.sources.read import read_log  # noqa: E402
 from sitl import evaluate  # noqa: E402
 
 DATA = ROOT / "tests" / "data" / "sitl"
+CACHE = ROOT / ".cache" / "sitl-logs"
+WITHIN = 2.0  # the goal: delivered within 2x of predicted
 
 
 def sim_truth(index: int, params: dict[str, float]) -> PoissonModel:
@@ -50,17 +63,38 @@ def sim_truth(index: int, params: dict[str, float]) -> PoissonModel:
     return PoissonModel(np.linalg.inv(m_sim) - np.eye(3), -ofs)
 
 
-def study(tlog: Path) -> list[str]:
+def yaw_error(tlog: Path) -> tuple[float, float]:
+    """The EKF yaw against SITL's truth: the median of ATTITUDE.yaw − SIMSTATE.yaw (deg) and of
+    the yaw rate (deg/s, SIMSTATE's body z rate), once the EKF has had 20 s."""
+    from pymavlink import mavutil
+
+    m = mavutil.mavlink_connection(str(tlog))
+    rows, att = [], None
+    while (x := m.recv_match(type=["ATTITUDE", "SIMSTATE"])) is not None:
+        if x.get_type() == "ATTITUDE":
+            att = (x.time_boot_ms * 1e-3, x.yaw)
+        elif att is not None:
+            rows.append((att[0], att[1], x.yaw, x.zgyro))
+    if len(rows) < 100:
+        return float("nan"), float("nan")
+    r = np.array(rows)
+    keep = r[:, 0] > r[0, 0] + 20.0
+    d = np.degrees(np.angle(np.exp(1j * (r[keep, 1] - r[keep, 2]))))
+    return float(np.median(d)), float(np.median(np.degrees(r[keep, 3])))
+
+
+def study(tlog: Path, settings: Settings = Settings()) -> list[dict]:
     meta = json.loads(tlog.with_suffix(".json").read_text())
     start = meta["params_at_start"]
     sim_params = {**{f"SIM_MAG{i}_{k}_{a}": start[f"COMPASS_{k}{'' if i == 1 else i}_{a}"]
                      for i in (1, 2, 3) for k in ("OFS", "DIA", "ODI") for a in "XYZ"
                      if f"COMPASS_{k}{'' if i == 1 else i}_{a}" in start},
                   **meta["injected"]}
+    yaw_err_deg, rate_dps = yaw_error(tlog)
     try:
-        cal = calibrate(read_log(tlog), Settings())
+        cal = calibrate(read_log(tlog), settings)
     except (LogError, FitError) as exc:
-        return [f"| {meta['case']} | - | - | - | - | - | - | - | - | - | - | refused: {exc} |"]
+        return [{"case": meta["case"], "refused": str(exc).split(";")[0]}]
     field = cal.earth_field.ned_mG
     rows = []
     for r in cal.compasses:
@@ -86,27 +120,93 @@ def study(tlog: Path) -> list[str]:
         vpred = r.vehicle_error_deg
         exact = r.index != 1 and not any(k.startswith(f"SIM_MAG{r.index}")
                                          for k in meta["injected"])
-        rows.append(
-            f"| {meta['case']} | {r.index}{' (exact)' if exact else ''} | "
-            f"{cal.reference.yaw_source} | {o.heading_span_deg:.0f} | {before:.3f} | "
-            f"{o.predicted_heading_error_deg:.3f} | {companion:.3f} | "
-            f"{companion / o.predicted_heading_error_deg:.2f} | {vpred:.3f} | {after:.3f} | "
-            f"{decision or '-'} | {r.status} |")
+        rows.append({"case": meta["case"], "compass": r.index, "exact": exact,
+                     "reference": cal.reference.yaw_source, "span_s": meta["span_s"],
+                     "headings_deg": o.heading_span_deg, "yaw_err": yaw_err_deg,
+                     "rate": rate_dps, "before": before,
+                     "predicted": o.predicted_heading_error_deg, "companion": companion,
+                     "vpred": vpred, "after": after, "decision": decision or "-",
+                     "status": r.status})
     return rows
+
+
+def _row(r: dict) -> str:
+    if "refused" in r:
+        return f"| {r['case']} | - | - | - | - | - | - | - | - | - | - | - | refused: " \
+               f"{r['refused']} |"
+    # a yaw-free log's EKF fuses compass 1 itself: its yaw error is that compass's
+    lead = f"{r['yaw_err']:+.2f} at {r['rate']:+.1f}" if r["reference"] != "none" else "-"
+    return (f"| {r['case']} | {r['compass']}{' (exact)' if r['exact'] else ''} | "
+            f"{r['reference']} | {r['span_s']:.0f} | {r['headings_deg']:.0f} | {lead} | "
+            f"{r['before']:.3f} | {r['predicted']:.3f} | {r['companion']:.3f} | "
+            f"{r['companion'] / r['predicted']:.2f} | {r['vpred']:.3f} | {r['after']:.3f} | "
+            f"{r['after'] / r['vpred']:.2f} | {r['decision']} | {r['status']} |")
+
+
+def summary(rows: list[dict]) -> list[str]:
+    """The distribution over the accepted compasses, and whether the exact ones were kept."""
+    ok = [r for r in rows if r.get("status") == "ok"]
+    out = []
+    for name, num, den in (("companion / predicted", "companion", "predicted"),
+                           ("vehicle after / vehicle predicted", "after", "vpred")):
+        x = np.array([r[num] / r[den] for r in ok])
+        if len(x):
+            out.append(f"- {name} over the {len(x)} accepted compasses: median "
+                       f"{np.median(x):.2f}, max {x.max():.2f}, within {WITHIN:g}x: "
+                       f"{np.count_nonzero(x <= WITHIN)}/{len(x)}")
+        else:
+            out.append(f"- {name}: no accepted compass")
+    exact = [r for r in rows if r.get("exact")]
+    kept = [r for r in exact if r["decision"] == "keep" and abs(r["after"] - r["before"]) < 1e-9]
+    out.append(f"- exact compasses left unchanged (keep, vehicle after = before): "
+               f"{len(kept)}/{len(exact)}")
+    missed = [r for r in ok if r["companion"] / r["predicted"] > WITHIN]
+    out += [f"- beyond {WITHIN:g}x: {r['case']} compass {r['compass']} "
+            f"({r['companion'] / r['predicted']:.2f}x; EKF yaw − truth {r['yaw_err']:+.2f}° "
+            f"at {r['rate']:+.1f}°/s)" for r in missed]
+    return out
+
+
+def ensure_cache(folder: Path = CACHE) -> str | None:
+    """Record the study's long logs into ``folder`` where absent; None, or why not."""
+    import asyncio
+
+    import record_sitl
+    from tests.helpers import ardupilot_sitl as ap
+
+    missing = [c for c in record_sitl.LONG_CASES if not (folder / f"{c.name}.json").exists()]
+    if not missing:
+        return None
+    why = ap.unavailable()
+    if why:
+        return f"long logs not recorded ({len(missing)} missing): {why}"
+    folder.mkdir(parents=True, exist_ok=True)
+    for case in missing:
+        asyncio.run(record_sitl.record_case(case, folder, record_sitl.LONG_S, 10.0))
+    return None
 
 
 def main(argv: list[str] | None = None) -> list[str]:
     argv = sys.argv[1:] if argv is None else argv
-    folder = Path(argv[0]) if argv else DATA
-    logs = sorted(folder.glob("*.tlog"))
+    record = "--no-record" not in argv
+    folders = [Path(a) for a in argv if not a.startswith("--")]
+    notes = []
+    if not folders:
+        folders = [DATA, CACHE]
+        if record:
+            why = ensure_cache()
+            notes += [f"- {why}"] if why else []
+    logs = [t for f in folders for t in sorted(f.glob("*.tlog"))]
     if not logs:
-        print(f"no real-SITL logs in {folder} (benchmarks/record_sitl.py records them)")
+        print(f"no real-SITL logs in {', '.join(map(str, folders))} "
+              "(benchmarks/record_sitl.py records them)")
         return []
-    out = ["| log | compass | reference | headings ° | vehicle before ° | predicted ° | "
-           "companion ° | companion / predicted | vehicle predicted ° | vehicle after ° | "
-           "decision | status |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for tlog in logs:
-        out += study(tlog)
+    out = ["| log | compass | reference | span s | headings ° | EKF yaw − truth ° at ψ̇ °/s | "
+           "vehicle before ° | predicted ° | companion ° | companion / predicted | "
+           "vehicle predicted ° | vehicle after ° | after / predicted | decision | status |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [r for tlog in logs for r in study(tlog)]
+    out += [_row(r) for r in rows] + [""] + summary(rows) + notes
     print("\n".join(out))
     return out
 

@@ -143,9 +143,12 @@ VERTICAL_BIAS_DEG = 0.25  # the constant bias's σ (harmless to S, not to an ano
 VERTICAL_DRIFT_DEG = 0.05  # how much that bias moves between legs and turns (σ)
 VERTICAL_DRIFT_S = 600.0  # ... on this time scale
 # The heading reference: white noise σ (--reference-error-deg) and a slow wander, by kind:
-# (its σ as a fraction of the stated σ, its correlation time). A dual-antenna GPS's multipath
-# wanders over a minute; a gyrocompass's settling and speed errors over ten; an EKF fusing a
-# trusted yaw follows its gyro bias between fixes.
+# (its σ as a fraction of the stated σ, its correlation time; --reference-wander-deg/-s state
+# them). A dual-antenna GPS's multipath wanders over a minute; a gyrocompass's settling and speed errors over ten; an EKF fusing a
+# trusted yaw follows its gyro bias between fixes: it holds a GPS yaw as at least 5° accurate
+# (NavEKF3_core::readGpsYawData), so a gyro bias that moves is followed late — SITL's gyro
+# drift (SIM_DRIFT_SPEED 0.05°/s per minute, reversing every 5 min) puts ATTITUDE.yaw ±0.5° off
+# for minutes (benchmarks/sitl_study.py), a warmed-up real gyro's far slower bias much less.
 # The tilt coupled to the turn (U9): its prior σ_κ0 = c·v/g for c = 5 % of the centripetal
 # acceleration missed at v = 5 m/s (ArduPilot SITL's EKF3, legs and turns: c ≈ 1 %).
 TURN_TILT_S = 0.05 * 5.0 / 9.81
