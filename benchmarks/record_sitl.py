@@ -1,7 +1,12 @@
 """Record real ArduPilot SITL telemetry logs (ArduRover motorboat) for the accuracy study.
 
     .venv/bin/python benchmarks/record_sitl.py [--out tests/data/sitl] [--span-s 120]
-        [--speedup 10] [--case NAME ...]
+        [--speedup 10] [--case NAME ...] [--long] [--dataflash]
+
+``--long``: the study's long cases (LONG_CASES, 8 minutes of simulated time each, about a minute
+of wall time at speedup 10; benchmarks/sitl_study.py records them into .cache/sitl-logs when
+absent); ``--dataflash`` keeps SITL's own DataFlash log beside the tlog. Cases with
+``settle_s`` are armed and driven that long before the log starts (the EKF's yaw has converged).
 
 Each case starts its own SITL (../shared/ardupilot-sitl), sets a sea state (SIM_WAVE_*),
 injects magnetometer errors (SIM_MAG1_*), optionally a GPS heading (NMEA HDT, EK3_SRC1_YAW 3,
@@ -62,6 +67,11 @@ GPS_YAW = {"GPS1_TYPE": 5.0, "SIM_GPS1_TYPE": 5.0, "SIM_GPS1_HDG": 1.0, "GPS_AUT
 # SITL's GPS is SIM_GPS1_LAG_MS = 100 ms late; ArduPilot's EKF dates its yaw by the NMEA
 # driver's assumed 200 ms (AP_GPS::gps_yaw_deg): set to 200 the two agree (the cause check).
 GPS_YAW_LAG_MATCHED = {**GPS_YAW, "SIM_GPS1_LAG_MS": 200.0}
+GPS_YAW_ONLY = {**GPS_YAW, "EK3_SRC1_YAW": 2.0}  # GPS yaw without the compass fallback
+# SITL's gyro drifts by default (SIM_DRIFT_SPEED 0.05°/s per minute, reversing every
+# SIM_DRIFT_TIME 5 min): the EKF, holding a GPS yaw as >= 5° accurate, lags that ramp by ±0.5°
+# of yaw. A warmed-up real gyro's bias moves far slower: this is SITL's gyro without it.
+STEADY_GYRO = {"SIM_DRIFT_SPEED": 0.0}
 SETTLE_S = 30.0  # driven before the log starts: the EKF's yaw has converged (a GPS yaw is taken
 # over from the compass's in the first ~15 s, 24° off at first), as a companion joining a
 # running vehicle sees it
@@ -86,11 +96,12 @@ CASES = (
     Case("straight_beam_sea", BEAM_SEA, ap.injected_errors(), (1500,)),
     Case("legs_big_soft_iron", ap.WAVES, BIG_SOFT_IRON, (1500, 1700, 1500, 1300)),
     Case("circles_gps_yaw", ap.WAVES, ap.injected_errors(), (1620,), GPS_YAW),
-    # committed for tests/test_sitl_study.py: a slow turn (a ship's rate) long enough to be
-    # accepted, without SCALED_IMU3 (compass 3 is exact like 2) to stay small
-    Case("slow_turn_gps_yaw", ap.WAVES, ap.injected_errors(), (1540,), GPS_YAW, 200.0,
-         SETTLE_S, ("RAW_IMU", "SCALED_IMU2", "ATTITUDE", "SIMSTATE", "GPS_RAW_INT",
-                    "SYSTEM_TIME")),
+    # committed for tests/test_sitl_study.py: a turn long enough to be accepted, fast enough
+    # that the EKF yaw's lead (0.1 s) counts, a gyro without SITL's drift; no SCALED_IMU3
+    # (compass 3 is exact like 2) to stay small
+    Case("turn_gps_yaw", ap.WAVES, {**ap.injected_errors(), **STEADY_GYRO}, (1555,), GPS_YAW,
+         200.0, SETTLE_S, ("RAW_IMU", "SCALED_IMU2", "ATTITUDE", "SIMSTATE", "GPS_RAW_INT",
+                           "SYSTEM_TIME")),
 )
 LONG_S = 480.0
 # The study's longer logs (benchmarks/sitl_study.py records them into .cache/sitl-logs when
@@ -111,6 +122,12 @@ LONG_CASES = (
          SETTLE_S),
     Case("long_legs_gps_yaw_beam_sea", BEAM_SEA, BIG_SOFT_IRON, (1500, 1560, 1500, 1440),
          GPS_YAW, LONG_S, SETTLE_S),
+    Case("long_slow_turn_gps_yaw_only", ap.WAVES, ap.injected_errors(), (1540,), GPS_YAW_ONLY,
+         LONG_S, SETTLE_S),
+    Case("long_slow_turn_gps_yaw_steady_gyro", ap.WAVES,
+         {**ap.injected_errors(), **STEADY_GYRO}, (1540,), GPS_YAW, LONG_S, SETTLE_S),
+    Case("long_legs_gps_yaw_steady_gyro", BEAM_SEA, {**BIG_SOFT_IRON, **STEADY_GYRO},
+         (1500, 1560, 1500, 1440), GPS_YAW, LONG_S, SETTLE_S),
 )
 
 

@@ -24,7 +24,10 @@ driver's lag): in a turn the EKF yaw leads, the heading reference's own timing e
 prediction counts as a stated σ (uncertainty.HEADING_LAG_SIGMA_S); the lag-matched case
 (SIM_GPS1_LAG_MS = 200) is the check of that cause.
 
-    .venv/bin/python benchmarks/sitl_study.py [DIR ...] [--no-record]
+    .venv/bin/python benchmarks/sitl_study.py [DIR ...] [--no-record] [--dataflash]
+
+(``--dataflash``: also SITL's own DataFlash logs in those folders, ATT against SIM, where
+record_sitl.py ``--dataflash`` kept them: the EKF's yaw error without the link in between.)
 """
 
 from __future__ import annotations
@@ -83,7 +86,41 @@ def yaw_error(tlog: Path) -> tuple[float, float]:
     return float(np.median(d)), float(np.median(np.degrees(r[keep, 3])))
 
 
-def study(tlog: Path, settings: Settings = Settings()) -> list[dict]:
+def dataflash_yaw_error(log: Path, window_s: float = 60.0) -> list[str]:
+    """The same from SITL's own DataFlash log (ATT against SIM on one clock, no link between):
+    the median per window of ATT.Yaw − SIM.Yaw and of the yaw rate."""
+    from pymavlink import DFReader
+
+    f = DFReader.DFReader_binary(str(log), zero_time_base=True)
+    att, sim = [], []
+    while (m := f.recv_match(type=["ATT", "SIM"])) is not None:
+        (att if m.get_type() == "ATT" else sim).append((m.TimeUS * 1e-6, m.Yaw))
+    a, t = np.array(att), np.array(sim)
+    truth = np.degrees(np.unwrap(np.radians(t[:, 1])))
+    ekf = np.interp(t[:, 0], a[:, 0], np.degrees(np.unwrap(np.radians(a[:, 1]))))
+    err = (ekf - truth + 180.0) % 360.0 - 180.0
+    rate = np.gradient(truth, t[:, 0])
+    since = t[:, 0] - t[0, 0]
+    return [f"| {log.stem} | {lo:.0f}–{lo + window_s:.0f} | {np.median(err[k]):+.2f} | "
+            f"{np.median(rate[k]):+.1f} |"
+            for lo in np.arange(0.0, since[-1] - window_s / 2, window_s)
+            if np.any(k := (since >= lo) & (since < lo + window_s))]
+
+
+# SITL's EKF yaw as measured (ATTITUDE − SIMSTATE, and ATT − SIM in its DataFlash): +0.5..+0.7°
+# for minutes, then −0.3..−0.6°, with the gyro drift's 5-min cycle (SIM_DRIFT_SPEED 0.05°/s per
+# minute, SIM_DRIFT_TIME 5). Stated for the logs with that drift, beside the default (0.1° over
+# 30 s: a warmed-up real gyro), as a user who knows the reference would state it.
+SITL_EKF_WANDER = {"reference_wander_deg": 0.5, "reference_wander_s": 300.0}
+
+
+def drifting_gps_yaw(meta: dict) -> bool:
+    """A log whose heading reference is the EKF's GPS yaw with SITL's default gyro drift."""
+    return meta.get("extra", {}).get("EK3_SRC1_YAW", 1.0) in (2.0, 3.0) \
+        and meta["injected"].get("SIM_DRIFT_SPEED", 0.05) > 0
+
+
+def study(tlog: Path, settings: Settings = Settings(), stated: str = "default") -> list[dict]:
     meta = json.loads(tlog.with_suffix(".json").read_text())
     start = meta["params_at_start"]
     sim_params = {**{f"SIM_MAG{i}_{k}_{a}": start[f"COMPASS_{k}{'' if i == 1 else i}_{a}"]
@@ -120,7 +157,7 @@ def study(tlog: Path, settings: Settings = Settings()) -> list[dict]:
         vpred = r.vehicle_error_deg
         exact = r.index != 1 and not any(k.startswith(f"SIM_MAG{r.index}")
                                          for k in meta["injected"])
-        rows.append({"case": meta["case"], "compass": r.index, "exact": exact,
+        rows.append({"case": meta["case"], "stated": stated, "compass": r.index, "exact": exact,
                      "reference": cal.reference.yaw_source, "span_s": meta["span_s"],
                      "headings_deg": o.heading_span_deg, "yaw_err": yaw_err_deg,
                      "rate": rate_dps, "before": before,
@@ -132,11 +169,11 @@ def study(tlog: Path, settings: Settings = Settings()) -> list[dict]:
 
 def _row(r: dict) -> str:
     if "refused" in r:
-        return f"| {r['case']} | - | - | - | - | - | - | - | - | - | - | - | refused: " \
+        return f"| {r['case']} | - | - | - | - | - | - | - | - | - | - | - | - | refused: " \
                f"{r['refused']} |"
     # a yaw-free log's EKF fuses compass 1 itself: its yaw error is that compass's
     lead = f"{r['yaw_err']:+.2f} at {r['rate']:+.1f}" if r["reference"] != "none" else "-"
-    return (f"| {r['case']} | {r['compass']}{' (exact)' if r['exact'] else ''} | "
+    return (f"| {r['case']} | {r['stated']} | {r['compass']}{' (exact)' if r['exact'] else ''} | "
             f"{r['reference']} | {r['span_s']:.0f} | {r['headings_deg']:.0f} | {lead} | "
             f"{r['before']:.3f} | {r['predicted']:.3f} | {r['companion']:.3f} | "
             f"{r['companion'] / r['predicted']:.2f} | {r['vpred']:.3f} | {r['after']:.3f} | "
@@ -146,12 +183,15 @@ def _row(r: dict) -> str:
 def summary(rows: list[dict]) -> list[str]:
     """The distribution over the accepted compasses, and whether the exact ones were kept."""
     ok = [r for r in rows if r.get("status") == "ok"]
+    changed = [r for r in ok if r["decision"] == "change"]
     out = []
-    for name, num, den in (("companion / predicted", "companion", "predicted"),
-                           ("vehicle after / vehicle predicted", "after", "vpred")):
-        x = np.array([r[num] / r[den] for r in ok])
+    for name, num, den, over, what in (
+            ("companion / predicted", "companion", "predicted", ok, "accepted compasses"),
+            ("vehicle after / vehicle predicted", "after", "vpred", changed,
+             "accepted compasses changed")):
+        x = np.array([r[num] / r[den] for r in over])
         if len(x):
-            out.append(f"- {name} over the {len(x)} accepted compasses: median "
+            out.append(f"- {name} over the {len(x)} {what}: median "
                        f"{np.median(x):.2f}, max {x.max():.2f}, within {WITHIN:g}x: "
                        f"{np.count_nonzero(x <= WITHIN)}/{len(x)}")
         else:
@@ -201,12 +241,25 @@ def main(argv: list[str] | None = None) -> list[str]:
         print(f"no real-SITL logs in {', '.join(map(str, folders))} "
               "(benchmarks/record_sitl.py records them)")
         return []
-    out = ["| log | compass | reference | span s | headings ° | EKF yaw − truth ° at ψ̇ °/s | "
+    out = ["| log | reference's errors | compass | reference | span s | headings ° | EKF yaw − truth ° at ψ̇ °/s | "
            "vehicle before ° | predicted ° | companion ° | companion / predicted | "
            "vehicle predicted ° | vehicle after ° | after / predicted | decision | status |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    rows = [r for tlog in logs for r in study(tlog)]
-    out += [_row(r) for r in rows] + [""] + summary(rows) + notes
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = []
+    for tlog in logs:
+        rows += study(tlog)
+        if drifting_gps_yaw(json.loads(tlog.with_suffix(".json").read_text())):
+            rows += study(tlog, Settings(**SITL_EKF_WANDER), "EKF wander 0.5°/300 s")
+    out += [_row(r) for r in rows] + [""]
+    for stated in dict.fromkeys(r["stated"] for r in rows if "stated" in r):
+        out += [f"With the reference's errors {stated}:"] + summary(
+            [r for r in rows if r.get("stated", stated) == stated])
+    out += notes
+    bins = [b for f in folders for b in sorted(f.glob("*.BIN"))] \
+        if "--dataflash" in argv else []
+    if bins:  # record_sitl.py --dataflash keeps them
+        out += ["", "| SITL DataFlash log | s of the log | ATT.Yaw − SIM.Yaw ° | ψ̇ °/s |",
+                "|---|---|---|---|"] + [r for b in bins for r in dataflash_yaw_error(b)]
     print("\n".join(out))
     return out
 

@@ -136,7 +136,13 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
                    default=HEADING_LAG_SIGMA_S,
                    help="σ of the heading reference's timing error (its latency is assumed, not "
                         "measured: ArduPilot dates a GPS yaw by the driver's stated lag); on a "
-                        "turn the heading is off by the rate of turn times it (default %(default)s)")
+                        "turn the heading is off by the rate of turn times it "
+                        "(default %(default)s)")
+    g.add_argument("--reference-wander-deg", type=_non_negative,
+                   help="σ of the heading reference's slow wander (default: by its kind, a "
+                        "fraction of --reference-error-deg)")
+    g.add_argument("--reference-wander-s", type=_non_negative,
+                   help="its correlation time (default: by the reference's kind)")
     g.add_argument("--position", type=_position, metavar="LAT,LON",
                    help="position for the field model, instead of the log's GPS (needed when "
                         "the log has no GPS fix, home or EKF origin)")
@@ -157,6 +163,8 @@ def settings_from(args: argparse.Namespace) -> Settings:
                     local_field=args.local_field, known_scale=args.known_scale,
                     reference_heading_error_deg=args.reference_error_deg,
                     reference_heading_lag_s=args.reference_lag_s,
+                    reference_wander_deg=args.reference_wander_deg,
+                    reference_wander_s=args.reference_wander_s,
                     force_external=args.force_external, set_primary=args.set_primary,
                     write_declination=args.write_declination)
 

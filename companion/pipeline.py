@@ -59,6 +59,8 @@ class Settings:
     known_scale: bool = False  # the magnetometer's gain is trusted: the intensity is estimable
     reference_heading_error_deg: float = 0.1  # σ of the true-heading reference, per sample
     reference_heading_lag_s: float = uncertainty.HEADING_LAG_SIGMA_S  # σ of its timing error
+    reference_wander_deg: float | None = None  # its slow wander's σ (None: by its kind)
+    reference_wander_s: float | None = None  # ... and correlation time
     force_external: bool = False  # an internal compass may be made external for its rotation
     set_primary: bool = False  # write COMPASS_PRIMARY / COMPASS_USEn when one compass is best
     write_declination: bool = False  # write the local declination (COMPASS_DEC, AUTODEC = 0)
@@ -222,7 +224,8 @@ def reference_errors(s: CompassSamples, settings: Settings, reference: Reference
         vertical_drift_deg=settings.vertical_drift_deg, yaw_source=reference.yaw_source,
         yaw_error_deg=settings.reference_heading_error_deg,
         lag_sigma_s=lag_sigma if np.isfinite(lag_sigma) else 0.0,
-        heading_lag_sigma_s=settings.reference_heading_lag_s)
+        heading_lag_sigma_s=settings.reference_heading_lag_s,
+        yaw_wander_deg=settings.reference_wander_deg, yaw_wander_s=settings.reference_wander_s)
 
 
 def fit_compass(s: CompassSamples, settings: Settings, reference: Reference,

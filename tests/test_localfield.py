@@ -129,7 +129,8 @@ GOOD_REFERENCE = AttitudeErrorConfig(roll_bias_deg=0.03, pitch_bias_deg=-0.02,
                                      turn_coupling=0.0, roll_noise_deg=0.05,
                                      pitch_noise_deg=0.05, yaw_noise_deg=0.1, yaw_wander_deg=0.0)
 SCENARIO_REFERENCE = ["--vertical-error-deg", "0.05", "--reference-correlation-s", "0",
-                      "--vertical-drift-deg", "0", "--vertical-bias-deg", "0.05"]
+                      "--vertical-drift-deg", "0", "--vertical-bias-deg", "0.05",
+                      "--reference-lag-s", "0"]  # the scenario's yaw is on time
 
 
 def true_rms(truth, out, who: str = "companion") -> dict[int, float]:

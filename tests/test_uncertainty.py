@@ -184,7 +184,7 @@ def test_a_perfect_reference_stated_as_such_is_not_penalised():
                    yaw_wander_deg=0)
     s, truth = ship(n=N, seed=3, turn_deg=360.0, errors=exact)
     r = calibrated(s, Settings(vertical_error_deg=1e-6, vertical_drift_deg=0.0,
-                               reference_heading_error_deg=1e-6))
+                               reference_heading_error_deg=1e-6, reference_heading_lag_s=0.0))
     delivered = delivered_deg(r.fit.model, truth)
     predicted = r.observability.predicted_heading_error_deg
     assert predicted < 0.05  # magnetometer noise only (the honest default gives ~0.12°)

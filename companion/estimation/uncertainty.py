@@ -144,11 +144,12 @@ VERTICAL_DRIFT_DEG = 0.05  # how much that bias moves between legs and turns (σ
 VERTICAL_DRIFT_S = 600.0  # ... on this time scale
 # The heading reference: white noise σ (--reference-error-deg) and a slow wander, by kind:
 # (its σ as a fraction of the stated σ, its correlation time; --reference-wander-deg/-s state
-# them). A dual-antenna GPS's multipath wanders over a minute; a gyrocompass's settling and speed errors over ten; an EKF fusing a
-# trusted yaw follows its gyro bias between fixes: it holds a GPS yaw as at least 5° accurate
-# (NavEKF3_core::readGpsYawData), so a gyro bias that moves is followed late — SITL's gyro
-# drift (SIM_DRIFT_SPEED 0.05°/s per minute, reversing every 5 min) puts ATTITUDE.yaw ±0.5° off
-# for minutes (benchmarks/sitl_study.py), a warmed-up real gyro's far slower bias much less.
+# them). A dual-antenna GPS's multipath wanders over a minute; a gyrocompass's settling and
+# speed errors over ten; an EKF fusing a trusted yaw follows its gyro bias between fixes: it
+# holds a GPS yaw as at least 5° accurate (NavEKF3_core::readGpsYawData), so a gyro bias that
+# moves is followed late — SITL's gyro drift (SIM_DRIFT_SPEED 0.05°/s per minute, reversing
+# every 5 min) puts ATTITUDE.yaw ±0.5° off for minutes (benchmarks/sitl_study.py), a warmed-up
+# real gyro's far slower bias much less.
 # The tilt coupled to the turn (U9): its prior σ_κ0 = c·v/g for c = 5 % of the centripetal
 # acceleration missed at v = 5 m/s (ArduPilot SITL's EKF3, legs and turns: c ≈ 1 %).
 TURN_TILT_S = 0.05 * 5.0 / 9.81
@@ -196,14 +197,18 @@ class ReferenceErrors:
                drift_s: float = VERTICAL_DRIFT_S, yaw_source: str = "attitude",
                yaw_error_deg: float = 0.1, lag_sigma_s: float = 0.0,
                turn_tilt_s: float = TURN_TILT_S,
-               heading_lag_sigma_s: float = HEADING_LAG_SIGMA_S) -> "ReferenceErrors":
-        """From the user's figures; the yaw's wander by the reference's kind (YAW_WANDER)."""
+               heading_lag_sigma_s: float = HEADING_LAG_SIGMA_S,
+               yaw_wander_deg: float | None = None, yaw_wander_s: float | None = None
+               ) -> "ReferenceErrors":
+        """From the user's figures; the yaw's wander by the reference's kind (YAW_WANDER)
+        unless stated."""
         vertical = (GaussMarkov(vertical_error_deg * DEG, correlation_s),
                     GaussMarkov(vertical_drift_deg * DEG, drift_s, mean_removed=True))
         wander, wander_s = YAW_WANDER.get(yaw_source, YAW_WANDER["attitude"])
+        wander_deg = wander * yaw_error_deg if yaw_wander_deg is None else yaw_wander_deg
         yaw = () if yaw_source == "none" else (
             GaussMarkov(yaw_error_deg * DEG, 0.0),
-            GaussMarkov(wander * yaw_error_deg * DEG, wander_s))
+            GaussMarkov(wander_deg * DEG, wander_s if yaw_wander_s is None else yaw_wander_s))
         return cls(vertical, vertical, yaw, vertical_bias_deg * DEG, lag_sigma_s, turn_tilt_s,
                    0.0 if yaw_source == "none" else heading_lag_sigma_s)
 
