@@ -124,6 +124,8 @@ LONG_CASES = (
          GPS_YAW, LONG_S, SETTLE_S),
     Case("long_slow_turn_gps_yaw_only", ap.WAVES, ap.injected_errors(), (1540,), GPS_YAW_ONLY,
          LONG_S, SETTLE_S),
+    Case("slow_turn_gps_yaw_240s", ap.WAVES, ap.injected_errors(), (1540,), GPS_YAW, 240.0,
+         SETTLE_S),  # shorter: the drift's wander does not average out
     Case("long_slow_turn_gps_yaw_steady_gyro", ap.WAVES,
          {**ap.injected_errors(), **STEADY_GYRO}, (1540,), GPS_YAW, LONG_S, SETTLE_S),
     Case("long_legs_gps_yaw_steady_gyro", BEAM_SEA, {**BIG_SOFT_IRON, **STEADY_GYRO},
