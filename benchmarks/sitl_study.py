@@ -22,7 +22,11 @@ its EKF yaw against the truth: the median of ATTITUDE.yaw − SIMSTATE.yaw and o
 lag). SITL's GPS is 0.1 s late (SIM_GPS1_LAG_MS) and the EKF dates its yaw 0.2 s back (the NMEA
 driver's lag): in a turn the EKF yaw leads, the heading reference's own timing error, which the
 prediction counts as a stated σ (uncertainty.HEADING_LAG_SIGMA_S); the lag-matched case
-(SIM_GPS1_LAG_MS = 200) is the check of that cause.
+(SIM_GPS1_LAG_MS = 200) is the check of that cause. SITL's gyro also drifts by default
+(SIM_DRIFT_SPEED 0.05°/s per minute, reversing every 5 min); the EKF, holding a GPS yaw as at
+least 5° accurate, follows it late and its yaw sits ±0.5° off for minutes, more than the default
+wander (0.1° over 30 s); those logs are also run with that wander stated (SITL_EKF_WANDER), and
+the steady-gyro cases (SIM_DRIFT_SPEED 0) are the check of that cause.
 
     .venv/bin/python benchmarks/sitl_study.py [DIR ...] [--no-record] [--dataflash]
 

@@ -22,7 +22,10 @@ TRUSTED = Reference("attitude", False, 2, "EKF yaw from GPS (test)")
 N = 24_000  # 20 minutes at 20 Hz
 
 
-def calibrated(s, settings=Settings()):
+ON_TIME = Settings(reference_heading_lag_s=0.0)  # the yaw made here has no timing error
+
+
+def calibrated(s, settings=ON_TIME):
     return calibrate_samples([s], {}, settings, 2026.5, TRUSTED).compasses[0]
 
 
