@@ -38,7 +38,7 @@ def perfect(scenario: str) -> sitl.Scenario:
 # what a user with a perfect reference says of it (the prediction follows what is stated)
 PERFECT_SETTINGS = Settings(vertical_error_deg=0.001, reference_correlation_s=0.0,
                             vertical_drift_deg=0.0, vertical_bias_deg=0.0,
-                            reference_heading_error_deg=0.001)
+                            reference_heading_error_deg=0.001, reference_heading_lag_s=0.0)
 
 
 async def with_sim(scenario: str | sitl.Scenario, body, *, seed: int = 3, before=None):

@@ -23,7 +23,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # what a user with a perfect reference says of it (the prediction follows what is stated)
 PERFECT_REFERENCE = ("--vertical-error-deg", "0.001", "--reference-correlation-s", "0",
                      "--vertical-drift-deg", "0", "--vertical-bias-deg", "0",
-                     "--reference-error-deg", "0.001")
+                     "--reference-error-deg", "0.001", "--reference-lag-s", "0")
 
 
 @pytest.fixture(scope="module")

@@ -87,7 +87,7 @@ def test_decide_keeps_what_is_not_better_beyond_the_fit():
 # needs the local field's anomaly taken (the honest default reference errors hide it).
 PERFECT_REFERENCE = Settings(vertical_error_deg=0.001, reference_correlation_s=0.0,
                              vertical_drift_deg=0.0, vertical_bias_deg=0.0,
-                             reference_heading_error_deg=0.001)
+                             reference_heading_error_deg=0.001, reference_heading_lag_s=0.0)
 
 
 @pytest.fixture(scope="module")
