@@ -32,6 +32,7 @@ DEFAULT_BAUD = 115200
 _BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000,
           921600, 1000000, 1500000, 2000000, 3000000)
 _MAX_INBOX_BYTES = 1 << 20  # pause reading (TCP) / drop (UDP, serial) beyond this backlog
+_RECV_BYTES = 65536  # one TCP read at most (a MAVLink frame is at most 280 bytes)
 _MAX_OUTBOX_BYTES = 1 << 18  # serial: drop writes beyond this unsent backlog
 
 
@@ -181,12 +182,26 @@ class Transport:
     def close(self) -> None:
         self._inbox.close(TransportClosed("closed"))
 
+    def end(self, reason: str) -> None:
+        """Declare the connection over for ``reason`` (what :meth:`recv` raises next)."""
+        self._inbox.close(TransportClosed(reason))
 
-class _TcpProtocol(asyncio.Protocol):
+
+class _TcpProtocol(asyncio.BufferedProtocol):
+    """Read into one buffer of our own (``recv_into``): asyncio's plain protocol allocates
+    256 KiB per read, which costs some 40 µs a read on this machine, whatever arrived."""
+
     def __init__(self, inbox: _Inbox) -> None:
         self.inbox = inbox
         self.transport: asyncio.Transport | None = None
         self.paused = False
+        self._buffer = memoryview(bytearray(_RECV_BYTES))
+
+    def get_buffer(self, sizehint: int) -> memoryview:
+        return self._buffer
+
+    def buffer_updated(self, nbytes: int) -> None:
+        self.data_received(bytes(self._buffer[:nbytes]))
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         assert isinstance(transport, asyncio.Transport)
@@ -234,6 +249,12 @@ class _UdpProtocol(asyncio.DatagramProtocol):
         self.inbox = inbox
         self.reply_to_sender = reply_to_sender
         self.peer: tuple[str, int] | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # asyncio receives every datagram into a fresh 256 KiB buffer (some 40 µs a read on
+        # this machine); no datagram is longer than 64 KiB
+        if isinstance(getattr(transport, "max_size", None), int):
+            transport.max_size = _RECV_BYTES  # type: ignore[attr-defined]
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         if self.reply_to_sender:

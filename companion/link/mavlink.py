@@ -239,12 +239,29 @@ class Subscription:
         return self._items.popleft() if self._items else None
 
     async def get(self) -> Message:
+        if not self._items:
+            await self.get_ready()
+        return self._items.popleft()
+
+    async def batch(self) -> list[Message]:
+        """Every message waiting (at least one, in order), taken at once: a consumer that
+        handles them in a plain loop pays one wake-up per chunk the link read, not an
+        ``await`` per message. It yields to the event loop once between two batches."""
+        if not self._items:
+            await self.get_ready()
+        else:
+            await asyncio.sleep(0)  # (what waited came meanwhile: let the loop read on)
+        items = list(self._items)
+        self._items.clear()
+        return items
+
+    async def get_ready(self) -> None:
+        """Until a message waits (raises :class:`LinkError` once the link is closed)."""
         while not self._items:
             if self._closed:
                 raise LinkError("the link is closed")
             self._ready.clear()
             await self._ready.wait()
-        return self._items.popleft()
 
     def __aiter__(self) -> Self:
         return self
@@ -449,7 +466,7 @@ class MavlinkLink:
     def stats(self) -> LinkStats:
         c = self._counts
         return LinkStats(bytes_received=c["bytes_received"], bytes_sent=c["bytes_sent"],
-                         messages_received=c["messages_received"],
+                         messages_received=sum(self._by_type.values()),
                          messages_sent=c["messages_sent"], crc_errors=c["crc_errors"],
                          bad_data=c["bad_data"], packets_lost=c["packets_lost"],
                          reconnects=c["reconnects"],
@@ -738,27 +755,35 @@ class MavlinkLink:
             await asyncio.sleep(delay)
 
     async def _pump(self, transport: Transport) -> str:
-        """Read and dispatch until the connection is lost; returns why."""
+        """Read and dispatch until the connection is lost; returns why. Silence is watched
+        aside (:meth:`_watch_silence`, a wake-up every ``check_s``), not by a timer per read."""
+        watchdog = asyncio.create_task(self._watch_silence(transport))
+        try:
+            while True:
+                try:
+                    data = await transport.recv()
+                except TransportClosed as exc:
+                    return str(exc)
+                self._feed(data)
+        finally:
+            watchdog.cancel()
+
+    async def _watch_silence(self, transport: Transport) -> None:
+        """End ``transport`` (its reason what :meth:`_pump` returns) once the vehicle is silent
+        too long: UDP and serial have no end of their own, and TCP says when it ends but not
+        when it is half open (a cut network, a peer that accepted and froze)."""
         check_s = min(0.5, self.vehicle_timeout_s / 4)
-        # TCP says when it ends, but not when it is half open (a cut network, a peer that
-        # accepted and froze): a TCP vehicle silent for this long is lost too
         tcp_silence_s = max(self.vehicle_timeout_s, TCP_SILENCE_S)
         since = time.monotonic()
         while True:
-            try:
-                async with asyncio.timeout(check_s):
-                    data = await transport.recv()
-            except TimeoutError:
-                data = b""
-            except TransportClosed as exc:
-                return str(exc)
-            if data:
-                self._feed(data)
+            await asyncio.sleep(check_s)
             if not self.endpoint.is_stream:
                 if self._heard_on_connection and self.heartbeat_age_s > self.vehicle_timeout_s:
-                    return f"no heartbeat from the vehicle for {self.vehicle_timeout_s:g} s"
+                    transport.end(f"no heartbeat from the vehicle for {self.vehicle_timeout_s:g} s")
+                    return
             elif min(self.heartbeat_age_s, time.monotonic() - since) > tcp_silence_s:
-                return f"no heartbeat on this TCP connection for {tcp_silence_s:g} s"
+                transport.end(f"no heartbeat on this TCP connection for {tcp_silence_s:g} s")
+                return
 
     def _feed(self, data: bytes) -> None:
         self._counts["bytes_received"] += len(data)
@@ -795,8 +820,7 @@ class MavlinkLink:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if src == (self.source_system, self.source_component):
             return  # our own packets echoed back by a router
-        self._counts["messages_received"] += 1
-        self._by_type[mtype] += 1
+        self._by_type[mtype] += 1  # (their sum: LinkStats.messages_received)
         seq = msg.get_seq()
         last = self._last_seq.get(src)
         gap = (seq - last - 1) % 256 if last is not None else 0
