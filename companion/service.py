@@ -268,41 +268,45 @@ class Service:
         return 1.0 / max(rates)
 
     async def consume(self) -> None:
-        """Per message only what must be: the collector takes it; a heading is made (and
-        published) when an output is due one. Nothing slow runs here (see solve_loop). A
-        message that waited longer than an output period since it arrived (the backlog of the
-        start, while the parameters were read) is collected but makes no heading: a stale
-        heading is worse than none."""
+        """Per message only what must be: the collector takes it; per chunk the link read, a
+        heading is made (and published) from each compass's latest sample when an output is
+        due one. Nothing slow runs here (see solve_loop). A sample that waited longer than an
+        output period since it arrived (the backlog of the start, while the parameters were
+        read) is collected but makes no heading: a stale heading is worse than none."""
         c = self.collector
         assert c is not None
         period_s, last = self.heading_period_s(), self._last_heading
-        async for msg in self.link.messages:
-            if not hasattr(msg, "_timestamp"):
-                msg._timestamp = time.time()  # arrival time, as a tlog would record it
-            index = c.take(msg)
-            if index and time.time() - msg._timestamp <= period_s:
-                now = time.monotonic()
-                if now - last.get(index, -math.inf) >= period_s:
+        take, messages = c.take, self.link.messages
+        latest: dict[int, float] = {}  # compass -> arrival of its latest sample in the batch
+        while True:
+            for msg in await messages.batch():
+                if not hasattr(msg, "_timestamp"):
+                    msg._timestamp = time.time()  # arrival time, as a tlog would record it
+                index = take(msg)
+                if index:
+                    latest[index] = msg._timestamp
+            if not latest:
+                continue
+            now, fresh = time.monotonic(), time.time() - period_s
+            for index, arrival in latest.items():
+                if arrival >= fresh and now - last.get(index, -math.inf) >= period_s:
                     h = c.heading(index)
                     if h is not None:
                         last[index] = now
                         self.publish(h, now)
+            latest.clear()
 
     def publish(self, h: Heading, now: float | None = None) -> None:
         self._headings[h.index] = h
         now = time.monotonic() if now is None else now
         if now - self._last_nvf.get(h.index, 0.0) >= 1.0 / self.cfg.nvf_hz:
             self._last_nvf[h.index] = now
-            boot_ms = int(h.boot_time_s * 1000) & 0xFFFFFFFF
-            encode = self.link.mav.named_value_float_encode
+            i = h.index
             with contextlib.suppress(Exception):  # one write for them all
-                self.link.send_many_nowait([encode(boot_ms, name.encode(), float(value))
-                                            for name, value in (
-                                                (f"HDG_MAG{h.index}", h.heading_mag_deg),
-                                                (f"HDG_TRUE{h.index}", h.heading_true_deg),
-                                                (f"HDG_ERR{h.index}", h.predicted_error_deg),
-                                                (f"HDG_TERR{h.index}", h.true_error_deg),
-                                                (f"HDG_VERR{h.index}", h.vehicle_error_deg))])
+                self.link.send_named_floats(int(h.boot_time_s * 1000) & 0xFFFFFFFF, (
+                    (f"HDG_MAG{i}", h.heading_mag_deg), (f"HDG_TRUE{i}", h.heading_true_deg),
+                    (f"HDG_ERR{i}", h.predicted_error_deg), (f"HDG_TERR{i}", h.true_error_deg),
+                    (f"HDG_VERR{i}", h.vehicle_error_deg)))
         first = min(self._headings)
         if self.nmea is not None and h.index == first:
             self.nmea.update(heading_mag_deg=h.heading_mag_deg,

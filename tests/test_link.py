@@ -246,6 +246,36 @@ def test_frame_splitter_on_real_packets() -> None:
     assert frame_msgid(packets[1]) == mavlink.MAVLINK_MSG_ID_PARAM_VALUE
 
 
+
+def test_named_floats_packed_as_pymavlink_packs_them() -> None:
+    """The heading output's own packing (framing.frame_v2) is byte for byte pymavlink's, the
+    sequence carried on, NaN, zeros (the payload's trailing zeros cut) and long names too."""
+    link = MavlinkLink("tcp:127.0.0.1:1", source_system=7, source_component=191)
+    written: list[bytes] = []
+    link._transport = object()  # type: ignore[assignment]
+    link._write = written.append  # type: ignore[method-assign]
+    link.mav.seq = 254
+    values = [("HDG_MAG1", 123.4), ("HDG_TRUE1", float("nan")), ("HDG_ERR1", 0.0),
+              ("HDG_TERR12", -1e30), ("X", float("inf"))]
+
+    async def send() -> None:  # two calls in one turn of the event loop: one write
+        link.send_named_floats(4_000_000_000, values[:2])
+        link.send_named_floats(4_000_000_000, values[2:])
+        assert written == []
+        await asyncio.sleep(0)
+
+    asyncio.run(send())
+    ref = mavlink.MAVLink(None, 7, 191)
+    ref.seq = 254
+    expected = b""
+    for name, value in values:
+        expected += bytes(ref.named_value_float_encode(4_000_000_000, name.encode(),
+                                                       value).pack(ref))
+        ref.seq = (ref.seq + 1) % 256
+    assert written == [expected]
+    assert link.mav.seq == ref.seq == 3 and link.stats.messages_sent == len(values)
+
+
 # ---- the link ----------------------------------------------------------------------------------
 
 def test_tcp_vehicle_heartbeat_streams_and_reconnect() -> None:

@@ -176,3 +176,20 @@ class Framer:
             i = end
         self._buf = buf[i:]
         return out
+
+
+def frame_v2(msgid: int, payload: bytes, seq: int, system: int, component: int) -> bytes:
+    """One unsigned MAVLink 2 frame, byte for byte as pymavlink packs it (the payload's
+    trailing zeros cut; the CRC over the bytes after the marker, then CRC_EXTRA), for what is
+    sent at rate: pymavlink's encode and pack cost some 15 µs a message."""
+    n = len(payload)
+    while n > 1 and payload[n - 1] == 0:
+        n -= 1
+    body = _HEADER_V2.pack(n, 0, 0, seq, system, component, msgid & 0xFFFF, msgid >> 16) \
+        + payload[:n]
+    return b"\xfd" + body + crc16(body + bytes((_CRC_EXTRA[msgid],))).to_bytes(2, "little")
+
+
+_HEADER_V2 = struct.Struct("<BBBBBBHB")  # len, incompat, compat, seq, sys, comp, msgid 24 bit
+NAMED_VALUE_FLOAT = mavlink.MAVLink_named_value_float_message
+

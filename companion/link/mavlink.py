@@ -59,7 +59,7 @@ from companion.link.endpoint import (
     parse_endpoint,
 )
 from companion.link.errors import LinkError, LinkTimeout
-from companion.link.framing import Framer
+from companion.link.framing import NAMED_VALUE_FLOAT, Framer, frame_v2
 from companion.link.signing import SigningParser, frame_is_signed, new_signing, raise_timestamp
 
 __all__ = ["AUTOPILOT_COMPONENT", "STREAM_OF_MESSAGE", "LinkEvent", "LinkStats", "MavlinkLink",
@@ -340,6 +340,7 @@ class MavlinkLink:
         self._events = Subscription(None, 64)  # LinkEvents, for the application to say
         self._restore_task: asyncio.Task[None] | None = None
         self._vehicle_boot_s: float | None = None  # the vehicle's clock on this connection
+        self._outbox: list[bytes] = []  # named floats of this turn of the loop (one write)
 
     def _new_parser(self) -> Any:
         parser = SigningParser(self._signing)
@@ -516,6 +517,40 @@ class MavlinkLink:
             mav.total_bytes_sent += len(buf)
         self._write(b"".join(out))
         self._counts["messages_sent"] += len(msgs)
+
+    def send_named_floats(self, boot_ms: int, values: Iterable[tuple[str, float]]) -> None:
+        """NAMED_VALUE_FLOAT messages (name ≤ 10 characters, value), packed by
+        :func:`~companion.link.framing.frame_v2` (pymavlink's packing when signing), written
+        with all the others of this turn of the event loop, in one write."""
+        if self._signing is not None:
+            encode = self.mav.named_value_float_encode
+            self.send_many_nowait([encode(boot_ms, name.encode(), float(value))
+                                   for name, value in values])
+            return
+        if self._transport is None:
+            raise LinkError(f"not connected to {self.endpoint}", endpoint=str(self.endpoint))
+        mav, out = self.mav, []
+        pack, msgid = NAMED_VALUE_FLOAT.unpacker.pack, NAMED_VALUE_FLOAT.id
+        for name, value in values:
+            out.append(frame_v2(msgid, pack(boot_ms, float(value), name.encode()), mav.seq,
+                                mav.srcSystem, mav.srcComponent))
+            mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += len(out)
+        data = b"".join(out)
+        mav.total_bytes_sent += len(data)
+        self._counts["messages_sent"] += len(out)
+        if not self._outbox:  # what the event loop's turn sends goes in one write
+            asyncio.get_running_loop().call_soon(self._flush_outbox)
+        self._outbox.append(data)
+
+    def _flush_outbox(self) -> None:
+        """One write for the output of a turn of the event loop: a write to a loopback TCP
+        peer costs the sender the receiver's work too (some 0.1-0.4 ms here)."""
+        data, self._outbox = b"".join(self._outbox), []
+        try:
+            self._write(data)
+        except LinkError as exc:  # lost meanwhile: the heading output goes on at reconnect
+            log.debug("named floats: %s", exc)
 
     def _write(self, data: bytes) -> None:
         transport = self._transport
