@@ -1,24 +1,35 @@
 """The live loop's weight and steadiness: CPU per message (solves included), the heading
-output's gaps and staleness, and memory over a simulated day (issue 16, item 3).
+output's gaps and staleness, memory over a simulated day, beside real ArduPilot SITL, and a
+live push at sea (issue 16, item 3).
 
-    python benchmarks/liveloop.py [--seconds 60] [--day-hours 24 --day-speedup 100]
+    python benchmarks/liveloop.py [--seconds 60] [--day-hours 24 --day-speedup 100] [--sitl]
+                                  [--push]
 
 The simulator runs in its own process (``companion sitl --listen``) at real time, streaming
 RAW_IMU, SCALED_IMU2 and ATTITUDE at the rate asked; the companion's service runs here, with
 its solves scheduled as in ``companion run`` (on new information, in a worker thread). CPU is
-this process's CPU time, all its threads (framing, the collector, flushes, solves,
+this process's CPU time, all its threads (reading, framing, the collector, flushes, solves,
 publishing), over the messages received in the window after a warm-up. The heading output is
 HDG_MAG1 (NAMED_VALUE_FLOAT) at ``NVF_HZ``: its longest gap between two sends, and its
 staleness — the time from the arrival of the magnetometer message it was made from (stamped
 as the link hands it over) to its send. Latency is the same per published heading.
 
+``--sitl``: the same figures with the companion against the real ArduRover SITL of
+``../shared/ardupilot-sitl`` at real time (started by the tests' harness,
+tests/helpers/ardupilot_sitl.py: waves, compass 1 disturbed, armed and circling), every
+stream as SITL sends it; skipped with the reason where SITL is absent.
+
 ``--day-hours``: the simulator at ``--day-speedup`` (``companion sitl --speedup``) over a real
 socket, the service here for that much simulated time: its resident memory over the day.
+
+``--push``: ``companion run --push --reboot`` against the simulator at 40× until the push is
+verified, scored on the simulator's truth.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import subprocess
 import sys
@@ -30,9 +41,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import sitl  # noqa: E402
 from companion import service  # noqa: E402
 from companion.live import State  # noqa: E402
+from sitl import evaluate  # noqa: E402
+from sitl.server import SimServer, parse_endpoint  # noqa: E402
 
+PUSH_SCENARIOS = ("moderate_turn", "moderate_compass_yaw", "local_anomaly")
 
 
 def free_port() -> int:
@@ -52,36 +67,29 @@ class TimedService(service.Service):
     sends: list[tuple[float, float]]  # (monotonic send time, staleness s) of HDG_MAG1
 
     async def consume(self) -> None:
-        self.latencies_s, self.sends = [], []
-        link = self.link
-        dispatch = link._dispatch
+        self.latencies_s, self.sends, self._arrival = [], [], {}
+        link, c = self.link, self.collector
+        dispatch, take = link._dispatch, c.take
 
-        def stamped(msg):  # arrival, as the link hands it over
-            msg._timestamp = time.time()
+        def stamped(msg):  # counted as the link hands it over (stamped on arrival by it)
             self.count += 1
             dispatch(msg)
 
-        link._dispatch = stamped
+        def timed(msg):  # the arrival of each compass's latest sample
+            index = take(msg)
+            if index:
+                self._arrival[index] = msg._timestamp
+            return index
+
+        link._dispatch, c.take = stamped, timed
         await super().consume()
 
     def publish(self, h, now=None) -> None:
         super().publish(h, now)
         if h.index == 1:
             sent = time.time()
-            self.latencies_s.append(sent - self._arrival)
-            self.sends.append((time.monotonic(), sent - self._arrival))
-
-    _arrival = 0.0
-
-
-def _timed_take(collector, svc: TimedService) -> None:
-    take = collector.take
-
-    def timed(msg):
-        svc._arrival = msg._timestamp
-        return take(msg)
-
-    collector.take = timed
+            self.latencies_s.append(sent - self._arrival[1])
+            self.sends.append((time.monotonic(), sent - self._arrival[1]))
 
 
 def start_sim(port: int, rate_hz: float, speedup: float = 1.0) -> subprocess.Popen:
@@ -114,20 +122,38 @@ async def warm_state(state_dir: Path, rate_hz: float, sim_s: float = 900.0,
 
 
 async def measure(rate_hz: float, seconds: float, warmup_s: float = 5.0,
-                  state_dir: Path | None = None) -> dict[str, float]:
+                  state_dir: Path | None = None, page=None) -> dict[str, float]:
     """At real time; from the samples in ``state_dir`` (a companion at sea a while), else
-    from nothing (the first minute: solves come often while every sample is new)."""
+    from nothing (the first minute: solves come often while every sample is new). ``page``:
+    None, or a function called with the live page's URL once it is served (a browser to open
+    it: benchmarks/web.py); the page is served only then."""
     port = free_port()
     sim = start_sim(port, rate_hz)
     try:
-        cfg = service.RunConfig(endpoint=f"tcp:127.0.0.1:{port}", rate_hz=rate_hz,
-                                nvf_hz=NVF_HZ)
-        async with service.MavlinkLink(cfg.endpoint) as link:
-            svc = TimedService(cfg, link)
-            await svc.start()
-            if state_dir is not None:  # (not cfg.state_dir: no reports written meanwhile)
-                service.load_state(state_dir, svc.collector)
-            _timed_take(svc.collector, svc)
+        return await measured(f"tcp:127.0.0.1:{port}", rate_hz, seconds, warmup_s, state_dir,
+                              page)
+    finally:
+        sim.terminate()
+        sim.wait(10)
+
+
+async def measured(endpoint: str, rate_hz: float, seconds: float, warmup_s: float = 5.0,
+                   state_dir: Path | None = None, page=None) -> dict[str, float]:
+    """The figures of the service against the vehicle on ``endpoint`` (see :func:`measure`)."""
+    cfg = service.RunConfig(endpoint=endpoint, rate_hz=rate_hz, nvf_hz=NVF_HZ)
+    async with service.MavlinkLink(cfg.endpoint) as link:
+        svc = TimedService(cfg, link)
+        await svc.start()
+        if state_dir is not None:  # (not cfg.state_dir: no reports written meanwhile)
+            service.load_state(state_dir, svc.collector)
+        async with contextlib.AsyncExitStack() as stack:
+            if page is not None:
+                from companion.outputs.web import WebOutput
+
+                svc.web = await stack.enter_async_context(WebOutput(
+                    "127.0.0.1:0", token="bench", endpoint=cfg.endpoint,
+                    collector=svc.collector, link=link, push=svc.do_push))
+                await asyncio.to_thread(page, svc.web.url)
             task = asyncio.create_task(svc.consume())
             solver = asyncio.create_task(svc.solve_loop())
             await asyncio.sleep(warmup_s)
@@ -142,16 +168,53 @@ async def measure(rate_hz: float, seconds: float, warmup_s: float = 5.0,
             task.cancel()
             solver.cancel()
             await asyncio.gather(task, solver, return_exceptions=True)
-        return {"rate_hz": rate_hz, "messages_per_s": n / wall, "cpu_us_per_message": 1e6 * cpu / n,
-                "cpu_percent": 100 * cpu / wall, "latency_median_us": 1e6 * float(np.median(lat)),
-                "latency_p99_us": 1e6 * float(np.percentile(lat, 99)),
-                "gap_max_s": float(np.diff(sends[:, 0]).max()),
-                "stale_max_s": float(sends[:, 1].max()),
-                "solves": svc.collector.solves - solves0,
-                "state": svc.collector.state.value if svc.collector else State.COLLECTING.value}
-    finally:
-        sim.terminate()
-        sim.wait(10)
+    return {"rate_hz": rate_hz, "messages_per_s": n / wall, "cpu_us_per_message": 1e6 * cpu / n,
+            "cpu_percent": 100 * cpu / wall, "latency_median_us": 1e6 * float(np.median(lat)),
+            "latency_p99_us": 1e6 * float(np.percentile(lat, 99)),
+            "gap_max_s": float(np.diff(sends[:, 0]).max()),
+            "stale_max_s": float(sends[:, 1].max()),
+            "solves": svc.collector.solves - solves0,
+            "state": svc.collector.state.value if svc.collector else State.COLLECTING.value}
+
+
+def sitl_rows(seconds: float, rate_hz: float = 50.0) -> list[str]:
+    """:func:`measured` beside real ArduPilot SITL at real time (module doc), or the reason
+    it was skipped."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from helpers import ardupilot_sitl as ap
+
+    why = ap.unavailable()
+    if why is not None:
+        return [f"Beside real SITL: skipped, {why}."]
+    import tempfile
+
+    async def sea_and_measure(sim) -> dict[str, float]:
+        async with ap.Gcs(sim) as gcs:  # waves, compass 1 disturbed, armed, circling
+            await gcs.set_params({"ARMING_CHECK": 0.0, **ap.WAVES, **ap.injected_errors()})
+            await gcs.wait_gps()
+            await gcs.arm()
+            gcs.drive()
+            return await measured(sim.url, rate_hz, seconds, warmup_s=10.0)
+
+    with tempfile.TemporaryDirectory() as d, \
+            ap.ArduPilotSitl.start(Path(d), speedup=1.0) as sim:
+        r = asyncio.run(sea_and_measure(sim))
+    return [f"Beside real ArduRover SITL (start-motorboat, real time, waves, circling; the "
+            f"companion asks {rate_hz:g} Hz, SITL sends what it sends: all its streams), "
+            f"{seconds:g} s window:", "", *table([("SITL, from nothing", r)])]
+
+
+def table(results: list[tuple[str, dict[str, float]]]) -> list[str]:
+    rows = [f"| stream rate Hz, start | messages/s in | CPU µs/message (solves included) | CPU % of a "
+            f"core | solves in the window | HDG_MAG1 at {NVF_HZ:.0f} Hz: longest gap ms | its "
+            "staleness, max ms | latency median µs | latency p99 µs |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for start, r in results:
+        rows.append(f"| {start} | {r['messages_per_s']:.0f} | {r['cpu_us_per_message']:.1f} | "
+                    f"{r['cpu_percent']:.1f} | {r['solves']:.0f} | {1e3 * r['gap_max_s']:.0f} | "
+                    f"{1e3 * r['stale_max_s']:.1f} | {r['latency_median_us']:.0f} | "
+                    f"{r['latency_p99_us']:.0f} |")
+    return rows
 
 
 def rss_mb() -> float:
@@ -191,24 +254,81 @@ async def day(hours: float, speedup: float, samples: int = 12) -> list[tuple[flo
     return rows
 
 
-def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100.0) -> list[str]:
-    rows = [f"| stream rate Hz, start | messages/s in | CPU µs/message (solves included) | CPU % of a "
-            f"core | solves in the window | HDG_MAG1 at {NVF_HZ:.0f} Hz: longest gap ms | its "
-            "staleness, max ms | latency median µs | latency p99 µs |",
-            "|---|---|---|---|---|---|---|---|---|"]
+async def push_at_sea(scenario: str, backups: Path, speedup: float = 40.0) -> dict[str, object]:
+    """``companion run --push --reboot`` against the simulator (in this process, at
+    ``speedup``) until the push is verified; scored on the simulator's truth."""
+    sim = sitl.Simulator(sitl.load_scenario(scenario), seed=3)
+    t0 = time.perf_counter()
+    async with SimServer(sim, endpoint=parse_endpoint("tcp:127.0.0.1:0"), speedup=speedup) as srv:
+        stop = asyncio.Event()
+        task = asyncio.create_task(srv.run(stop=stop))
+        try:
+            result = await service.run(service.RunConfig(
+                endpoint=f"tcp:127.0.0.1:{srv.port}", push=True, reboot=True,
+                push_limit_deg=0.05, push_min_span_deg=359.0, solve_period_s=1.0,
+                backup_dir=backups, max_run_s=150.0,
+                stop_after=(State.VERIFIED, State.ROLLED_BACK)))
+        finally:
+            stop.set()
+            await task
+    wall = time.perf_counter() - t0
+    truth, cal = sim.truth(), result.calibration
+    vehicle, own = [], []
+    for r in cal.compasses:
+        o = r.observability
+        kw = {"max_roll_deg": max(abs(v) for v in o.roll_range_deg),
+              "max_pitch_deg": max(abs(v) for v in o.pitch_range_deg),
+              "attitude_bias_deg": evaluate.attitude_bias_deg(truth)}
+        # the vehicle with what was pushed, turned true with its own (the chart's) declination
+        read = evaluate.vehicle_reader(truth, r.index, sim.params.snapshot())
+        vehicle.append(evaluate.rms(evaluate.true_heading_error_deg(
+            read, truth, cal.earth_field.declination_deg, **kw)))
+        # the companion's own heading (HDT, MQTT): its model, its local declination
+        ship, _ = evaluate.truth_model(truth, r.index)
+        mine = (lambda b, f=r.fit.model, t=ship: f.correct(t.distort(b)))
+        own.append(evaluate.rms(evaluate.true_heading_error_deg(
+            mine, truth, float(np.median(r.declination_deg)), **kw)))
+    return {"state": result.state.value, "reference": cal.reference.yaw_source,
+            "predicted": max(r.observability.predicted_heading_error_deg for r in cal.compasses),
+            "vehicle": vehicle, "own": own, "sim_s": sim.elapsed_s, "wall_s": wall}
+
+
+def push_rows() -> list[str]:
     import tempfile
 
+    rows = ["Live push at sea (40× speed-up, push at ≤ 0.05° predicted after a full turn; "
+            "scored on the truth after the reboot, independent headings and tilts seen; the "
+            "vehicle turns true with its chart declination, the companion with the local "
+            "one):", "",
+            "| scenario | reference | state | sim s at push | predicted ° | vehicle true heading "
+            "RMS after ° (c1 / c2) | companion true heading RMS ° | wall s |",
+            "|---|---|---|---|---|---|---|---|"]
+    with tempfile.TemporaryDirectory() as d:
+        for name in PUSH_SCENARIOS:
+            r = asyncio.run(push_at_sea(name, Path(d) / name))
+            rows.append(f"| {name} | {r['reference']} | {r['state']} | {r['sim_s']:.0f} | "
+                        f"{r['predicted']:.3f} | {' / '.join(f'{v:.3f}' for v in r['vehicle'])} | "
+                        f"{' / '.join(f'{v:.3f}' for v in r['own'])} | {r['wall_s']:.0f} |")
+    return rows
+
+
+def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100.0,
+         beside_sitl: bool = False, push: bool = False) -> list[str]:
+    import tempfile
+
+    results = []
     for rate, warm in ((50.0, False), (50.0, True), (400.0, False), (400.0, True)):
         with tempfile.TemporaryDirectory() as d:
             if warm:
                 asyncio.run(warm_state(Path(d), rate))
             r = asyncio.run(measure(rate, seconds, state_dir=Path(d) if warm else None))
-        start = "at sea 15 min" if warm else "from nothing"
-        rows.append(f"| {rate:.0f}, {start} | {r['messages_per_s']:.0f} | {r['cpu_us_per_message']:.1f} | "
-                    f"{r['cpu_percent']:.1f} | {r['solves']:.0f} | {1e3 * r['gap_max_s']:.0f} | "
-                    f"{1e3 * r['stale_max_s']:.1f} | {r['latency_median_us']:.0f} | "
-                    f"{r['latency_p99_us']:.0f} |")
+        results.append((f"{rate:.0f}, {'at sea 15 min' if warm else 'from nothing'}", r))
+    rows = table(results)
     print("\n".join(rows), flush=True)
+    if beside_sitl:
+        rows += ["", *sitl_rows(seconds)]
+    if push:
+        rows += ["", *push_rows()]
     if day_hours > 0:
         d = asyncio.run(day(day_hours, day_speedup))
         rows += ["", f"Memory over {day_hours:g} simulated hours (`companion sitl --speedup "
@@ -226,5 +346,7 @@ if __name__ == "__main__":
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--day-hours", type=float, default=0.0)
     p.add_argument("--day-speedup", type=float, default=100.0)
+    p.add_argument("--sitl", action="store_true", help="also beside real ArduPilot SITL")
+    p.add_argument("--push", action="store_true", help="also a live push at sea (simulator)")
     a = p.parse_args()
-    main(a.seconds, a.day_hours, a.day_speedup)
+    main(a.seconds, a.day_hours, a.day_speedup, a.sitl, a.push)

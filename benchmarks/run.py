@@ -121,8 +121,10 @@ def main() -> int:
         steps.insert(1, ("Log reading", readers))
     from accuracy import main as accuracy
     from localfield import main as localfield
-    from live import main as live
     from liveloop import main as liveloop
+
+    def live() -> list[str]:  # benchmarks/liveloop.py --sitl --push
+        return liveloop(beside_sitl=True, push=True)
 
     def attitude_errors() -> list[str]:  # the simulator's reference errors beside real SITL's
         real = sorted(str(p) for p in (ROOT / "tests" / "data" / "sitl").glob("*.tlog"))
@@ -144,8 +146,8 @@ def main() -> int:
               ("Calibration study on real ArduPilot SITL logs", sitl_study),
               ("Accuracy against the simulator's truth", accuracy),
               ("Local field against the chart", localfield),
-              ("Live companion: CPU and latency", live),
-              ("Live loop: CPU per message with solves, heading gaps and staleness", liveloop)]
+              ("Live loop: CPU per message with solves, heading gaps and staleness; beside "
+               "real SITL; a live push at sea", live)]
 
     def load() -> list[str]:  # its own process: the memory measured is the collector's alone
         hours = os.environ.get("BENCH_LOAD_HOURS", "1")  # benchmarks/load.py alone: 8 h
@@ -158,7 +160,7 @@ def main() -> int:
         print(f"\n## {title}\n", flush=True)
         rows = fn()
         sections.append((title, list(rows) if rows else []))
-        if fn not in (accuracy, localfield, live, liveloop, sitl_study) and rows:
+        if fn not in (accuracy, localfield, live, sitl_study) and rows:
             print("\n".join(rows), flush=True)
     text = "# Benchmark results\n\nWritten by `make bench` (benchmarks/run.py).\n"
     for title, rows in sections:

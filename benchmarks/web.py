@@ -1,10 +1,10 @@
-"""The live page's cost to the live loop: benchmarks/live.py's CPU per message with a headless
+"""The live page's cost to the live loop: benchmarks/liveloop.py's CPU per message with a headless
 chromium connected to ``companion run --http`` against without the page.
 
     python benchmarks/web.py [--pairs N] [--seconds S] [--rate-hz R]
 
 Runs without / with the browser in alternation (the machine's load drifts), each as
-benchmarks/live.py measures: the simulator in its own process at real time, the companion's
+benchmarks/liveloop.py measures: the simulator in its own process at real time, the companion's
 service in this one, CPU of this process (parsing, alignment, solving every 5 s, publishing and,
 with the page, serving it: its live documents every 0.5 s and a calibration view per solve).
 The browser runs in its own processes (Debian's chromium through /usr/bin/chromedriver) and
@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import live  # noqa: E402
+import liveloop as live  # noqa: E402
 
 
 def open_browser():

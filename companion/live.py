@@ -44,7 +44,7 @@ from companion.sources.tlog import MAG_MESSAGES, _Collector as MessageRows
 ALIGN_MARGIN_S = 0.5  # mag samples this close to the newest attitude wait for the next flush
 CONTEXT_S = 2.0  # attitude kept across flushes for interpolation
 FLUSH_PERIOD_S = 30.0  # of the vehicle's time: rows aligned in batches this long (a flush has a
-# fixed cost of some 20 ms, whatever its length: benchmarks/live.py)
+# fixed cost of some 20 ms, whatever its length: benchmarks/liveloop.py)
 MAG_WAIT_S = 10.0  # magnetometer rows with no attitude to align against are dropped after this
 MAX_BUFFER_S = 120.0  # without auto_flush: flushed here all the same when none came this long
 OFFSET_ROWS = 512  # clock-offset rows kept (their median places the boot clock in UNIX time)

@@ -342,7 +342,8 @@ class Service:
                 added = c.finish_flush(await asyncio.to_thread(job))
                 if added and self.cfg.state_dir is not None:  # kept at every flush, not solve
                     await asyncio.to_thread(save_state, self.cfg.state_dir, c)
-            why = self.schedule.due(time.monotonic(), c.boot_time_s, c.reservoirs)
+            why = self.schedule.due(time.monotonic(), c.boot_time_s, c.reservoirs,
+                                    c.calibration is not None and c.calibration.status == "ok")
             if why is None:
                 continue
             log.debug("solving: %s", why)
@@ -639,12 +640,14 @@ class _ProcessPlot:
 
 
 def _cpu_timed(job: Any, schedule: SolveSchedule) -> Any:
-    """Run a solve job and tell the schedule its CPU time (this thread's)."""
-    t0 = time.thread_time()
+    """Run a solve job and tell the schedule its CPU time: the process's meanwhile (the solve
+    fits its compasses in threads of its own, which this thread's time would miss; the live
+    loop's share counts too, an upper bound)."""
+    t0 = time.process_time()
     try:
         return job()
     finally:
-        schedule.cost(time.thread_time() - t0)
+        schedule.cost(time.process_time() - t0)
 
 
 async def _until_not_pushing(svc: Service) -> None:

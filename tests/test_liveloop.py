@@ -67,6 +67,30 @@ def test_the_schedule_solves_on_new_attitudes_and_time_not_on_the_clock():
     assert s.due(600.0, 931.0, reservoirs) == "parameters"
 
 
+def test_once_calibrated_a_solve_waits_for_the_samples_that_pay_for_it():
+    """With a good calibration held, new attitudes start a solve only once the samples added
+    since the last one have earned its CPU at max_cost_per_sample_s each; before (the first
+    minutes) only max_duty bounds them."""
+    res = SampleReservoir(20000)
+    reservoirs = {1: res}
+    s = SolveSchedule(min_period_s=5.0, refresh_s=300.0, min_samples=200,
+                      max_cost_per_sample_s=1e-4, max_duty=0.01)
+    res.add(chunk(10.0, n=500), np.eye(3))
+    s.started(0.0, 10.0, reservoirs, "first")
+    s.cost(0.2)  # 0.2 s of CPU: 2000 samples at 100 µs each before the next, once calibrated
+    res.add(chunk(100.0, n=1000, t0_s=100.0), np.eye(3))  # a turn: new headings
+    assert s.due(100.0, 120.0, reservoirs, calibrated=False) == "new attitudes"
+    assert s.due(100.0, 120.0, reservoirs, calibrated=True) is None  # 1000 samples: not yet
+    res.add(chunk(200.0, n=999, t0_s=200.0), np.eye(3))
+    assert s.due(200.0, 220.0, reservoirs, calibrated=True) is None  # 1999
+    res.add(chunk(200.0, n=1, t0_s=230.0), np.eye(3))
+    assert s.due(240.0, 240.0, reservoirs, calibrated=True) == "new attitudes"  # 2000
+    s.invalidate()  # changed parameters are solved for at once, paid or not
+    s.started(240.0, 240.0, reservoirs, "new attitudes")
+    s.invalidate()
+    assert s.due(300.0, 300.0, reservoirs, calibrated=True) == "parameters"
+
+
 def feed(collector, sim, until_s: float, rate_hz: float, every_s: float = 5.0,
          each=lambda: None) -> int:
     """The simulator's packets, parsed as the link does (its framer), into the collector
@@ -151,7 +175,7 @@ def test_the_heading_output_has_no_gap_across_solves(tmp_path):
     and no value staler than that, while the companion solves several times (it used to stall
     0.5-1.1 s after every solve, then send 5-9° stale values). The output at 2 Hz: on this
     loaded 2-core machine the operating system alone delays a process by a few tenths of a
-    second now and then (benchmarks/live.py measures the gaps at 5 and 20 Hz)."""
+    second now and then (benchmarks/liveloop.py measures the gaps at 5 and 20 Hz)."""
     nvf_hz = 2.0
     heard: list[tuple[float, str, float]] = []  # (receipt, name or text, staleness s)
 
