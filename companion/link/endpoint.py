@@ -22,6 +22,7 @@ import errno
 import logging
 import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -132,9 +133,13 @@ class _Inbox:
         self.dropped_bytes = 0
         self.closed: BaseException | None = None
         self._ready = asyncio.Event()
+        self.sink: Callable[[bytes], None] | None = None  # Transport.deliver_to
 
     def put(self, data: bytes) -> None:
         if self.closed is None and data:
+            if self.sink is not None:
+                self.sink(data)
+                return
             self.chunks.append(data)
             self.size += len(data)
             self._ready.set()
@@ -171,6 +176,27 @@ class Transport:
 
     def _after_recv(self) -> None:
         pass
+
+    def deliver_to(self, sink: Callable[[bytes], None]) -> None:
+        """From now on hand every chunk received to ``sink`` at once, in the transport's own
+        callback (no task woken per chunk: on a loaded machine every wake-up costs tens of µs
+        of CPU), what waited first; :meth:`wait_closed` then waits for the end."""
+        inbox = self._inbox
+        if inbox.chunks:
+            data = b"".join(inbox.chunks)
+            inbox.chunks.clear()
+            inbox.size = 0
+            self._after_recv()
+            sink(data)
+        inbox.sink = sink
+
+    async def wait_closed(self) -> str:
+        """Until the connection ends; why it did."""
+        inbox = self._inbox
+        while inbox.closed is None:
+            inbox._ready.clear()
+            await inbox._ready.wait()
+        return str(inbox.closed)
 
     @property
     def closed(self) -> bool:

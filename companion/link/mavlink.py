@@ -790,16 +790,13 @@ class MavlinkLink:
             await asyncio.sleep(delay)
 
     async def _pump(self, transport: Transport) -> str:
-        """Read and dispatch until the connection is lost; returns why. Silence is watched
-        aside (:meth:`_watch_silence`, a wake-up every ``check_s``), not by a timer per read."""
+        """Dispatch what the connection delivers until it is lost; returns why. Silence is
+        watched aside (:meth:`_watch_silence`, a wake-up every ``check_s``), not by a timer
+        per read."""
         watchdog = asyncio.create_task(self._watch_silence(transport))
         try:
-            while True:
-                try:
-                    data = await transport.recv()
-                except TransportClosed as exc:
-                    return str(exc)
-                self._feed(data)
+            transport.deliver_to(self._feed)  # parsed and dispatched as the bytes arrive
+            return await transport.wait_closed()
         finally:
             watchdog.cancel()
 
