@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
+import os
 import socket
 import subprocess
 import sys
@@ -204,6 +206,75 @@ def sitl_rows(seconds: float, rate_hz: float = 50.0) -> list[str]:
             f"{seconds:g} s window:", "", *table([("SITL, from nothing", r)])]
 
 
+def fixed_costs() -> dict[str, float]:
+    """What the figures are made of, measured here and now (µs of CPU): a blocking wake-up of
+    the event loop (a task sleeping 5 ms: the process sleeps and is woken, as for every chunk
+    the link reads at 50 Hz); the per-message path warm (the link's framing and dispatch and
+    Collector.take on a stream of RAW_IMU, SCALED_IMU2 and ATTITUDE read 27 messages a chunk,
+    best of 5); a heading made and its five NAMED_VALUE_FLOAT packed (warm)."""
+    from companion.link.mavlink import MavlinkLink, mavlink
+    from companion.live import Collector
+    from companion.pipeline import Settings
+
+    async def wakeups(n: int = 400) -> float:
+        t0 = time.process_time()
+        for _ in range(n):
+            await asyncio.sleep(0.005)
+        return 1e6 * (time.process_time() - t0) / n
+
+    mav = mavlink.MAVLink(None, 1, 1)
+    chunks = []
+    for k in range(400):
+        chunk = b""
+        for j in range(9):
+            t_s = 1000.0 + 0.002 * (9 * k + j)
+            chunk += mav.raw_imu_encode(int(t_s * 1e6), 0, 0, 1000, 0, 0, 0, 200, -100, 300,
+                                        0, 0).pack(mav)
+            chunk += mav.scaled_imu2_encode(int(t_s * 1e3), 0, 0, 1000, 0, 0, 0, 201, -101, 301,
+                                            0).pack(mav)
+            chunk += mav.attitude_encode(int(t_s * 1e3), 0.01, 0.02, 1.0, 0.0, 0.0, 0.0).pack(mav)
+        chunks.append(chunk)
+    n = 27 * len(chunks)
+
+    async def paths() -> tuple[float, float]:
+        link = MavlinkLink("tcp:127.0.0.1:9")
+        link._vehicle = (1, 1)
+        sub = link.messages
+        best = math.inf
+        for _ in range(5):
+            c = Collector(Settings())
+            c.auto_flush = False
+            link._last_seq.clear()
+            t0 = time.process_time()
+            for chunk in chunks:
+                link._feed(chunk)
+                while (msg := sub.get_nowait()) is not None:
+                    c.take(msg)
+            best = min(best, time.process_time() - t0)
+        link._transport = object()  # no socket: the packing alone
+        link._write = lambda data: None
+        svc = service.Service(service.RunConfig(endpoint="tcp:127.0.0.1:9"), link)
+        svc.collector = c
+        t0 = time.process_time()
+        for _ in range(1000):
+            svc.publish(c.heading(1))
+            svc._last_nvf.clear()
+        await asyncio.sleep(0)
+        return 1e6 * best / n, 1e6 * (time.process_time() - t0) / 1000
+
+    message_us, publish_us = asyncio.run(paths())
+    return {"wakeup_us": asyncio.run(wakeups()), "message_us": message_us,
+            "publish_us": publish_us, "load": os.getloadavg()[0]}
+
+
+def fixed_rows() -> list[str]:
+    f = fixed_costs()
+    return [f"Made of (this machine, now, load average {f['load']:.1f} on {os.cpu_count()} "
+            f"cores): a blocking wake-up of the event loop {f['wakeup_us']:.0f} µs of CPU; the "
+            f"per-message path warm (framing, dispatch, Collector.take) {f['message_us']:.1f} µs; "
+            f"a heading made and published (5 NAMED_VALUE_FLOAT packed) {f['publish_us']:.0f} µs."]
+
+
 def table(results: list[tuple[str, dict[str, float]]]) -> list[str]:
     rows = [f"| stream rate Hz, start | messages/s in | CPU µs/message (solves included) | CPU % of a "
             f"core | solves in the window | HDG_MAG1 at {NVF_HZ:.0f} Hz: longest gap ms | its "
@@ -218,8 +289,6 @@ def table(results: list[tuple[str, dict[str, float]]]) -> list[str]:
 
 
 def rss_mb() -> float:
-    import os
-
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
@@ -323,7 +392,7 @@ def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100
                 asyncio.run(warm_state(Path(d), rate))
             r = asyncio.run(measure(rate, seconds, state_dir=Path(d) if warm else None))
         results.append((f"{rate:.0f}, {'at sea 15 min' if warm else 'from nothing'}", r))
-    rows = table(results)
+    rows = table(results) + ["", *fixed_rows()]
     print("\n".join(rows), flush=True)
     if beside_sitl:
         rows += ["", *sitl_rows(seconds)]
