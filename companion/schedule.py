@@ -14,12 +14,13 @@ nothing changes between two solves. :class:`SolveSchedule` says a solve is due w
 
 and never sooner than ``min_period_s`` (wall clock) after the last one, nor sooner than the
 last solve's CPU time over ``max_duty`` of the vehicle's time (solves take at most that share
-of a core per second: 1 %, a solve of 1.5 s at most every 150 s). Once calibrated, a solve
-for new attitudes or a refresh also waits until the samples added since the last one have
-earned its CPU at ``max_cost_per_sample_s`` each (10 µs: about 7 µs per message received
-with two compasses): the live loop's CPU per message stays bounded, solves included, at any
-stream rate — at 50 Hz at sea a solve of 1.5 s of CPU comes at most every 12 min or so. Before
-the first good calibration only ``max_duty`` bounds them (the first minutes: converge).
+of a core per second: 1 %, a solve of 1.5 s at most every 150 s). Once the reservoirs are
+full (``FULL`` of their capacity: at sea, new samples only replace kept ones), a solve for
+new attitudes or a refresh also waits until the samples added since the last one have earned
+its CPU at ``max_cost_per_sample_s`` each (10 µs: about 7 µs per message received with two
+compasses): the live loop's CPU per message stays bounded, solves included, at any stream
+rate — at 50 Hz a solve of 1.5 s of CPU comes at most every 12 min or so. While they fill (the
+first minutes: every solve sees much more than the last) only ``max_duty`` bounds them.
 Times are arguments.
 """
 
@@ -32,13 +33,16 @@ from dataclasses import dataclass, field
 from companion.samples import SampleReservoir
 
 
+FULL = 0.9  # of a reservoir's capacity: it only replaces samples from then on
+
+
 @dataclass
 class SolveSchedule:
     min_period_s: float = 5.0  # wall clock, between the starts of two solves
     refresh_s: float = 300.0  # the vehicle's time
     new_cells_fraction: float = 0.10
     max_duty: float = 0.01
-    max_cost_per_sample_s: float = 10e-6  # once calibrated: solve CPU per sample added since
+    max_cost_per_sample_s: float = 10e-6  # reservoirs full: solve CPU per sample added since
     last_cost_s: float = 0.0  # CPU time of the last solve (:meth:`cost`)
     min_samples: int = 200
     _last_wall_s: float = -math.inf
@@ -48,10 +52,9 @@ class SolveSchedule:
     _invalid: bool = True
     reasons: dict[str, int] = field(default_factory=dict)  # solves started, by reason
 
-    def due(self, wall_s: float, data_s: float, reservoirs: Mapping[int, SampleReservoir],
-            calibrated: bool = False) -> str | None:
-        """Why a solve is due now (see the module doc), else None. ``calibrated``: a good
-        calibration is held (the per-sample budget applies)."""
+    def due(self, wall_s: float, data_s: float,
+            reservoirs: Mapping[int, SampleReservoir]) -> str | None:
+        """Why a solve is due now (see the module doc), else None."""
         if wall_s - self._last_wall_s < self.min_period_s:
             return None
         if data_s - self._last_data_s < self.last_cost_s / self.max_duty:
@@ -63,7 +66,9 @@ class SolveSchedule:
         if self._invalid:
             return "parameters"
         added = sum(r.added for r in reservoirs.values())
-        if calibrated and added - self._added < self.last_cost_s / self.max_cost_per_sample_s:
+        full = all(len(r) >= FULL * r.capacity for r in reservoirs.values()
+                   if len(r) >= self.min_samples)
+        if full and added - self._added < self.last_cost_s / self.max_cost_per_sample_s:
             return None  # not yet earned by the samples since the last solve
         cells = sum(r.cells_seen for r in reservoirs.values())
         if cells - self._cells >= max(1, math.ceil(self.new_cells_fraction * self._cells)):

@@ -342,8 +342,7 @@ class Service:
                 added = c.finish_flush(await asyncio.to_thread(job))
                 if added and self.cfg.state_dir is not None:  # kept at every flush, not solve
                     await asyncio.to_thread(save_state, self.cfg.state_dir, c)
-            why = self.schedule.due(time.monotonic(), c.boot_time_s, c.reservoirs,
-                                    c.calibration is not None and c.calibration.status == "ok")
+            why = self.schedule.due(time.monotonic(), c.boot_time_s, c.reservoirs)
             if why is None:
                 continue
             log.debug("solving: %s", why)

@@ -67,28 +67,27 @@ def test_the_schedule_solves_on_new_attitudes_and_time_not_on_the_clock():
     assert s.due(600.0, 931.0, reservoirs) == "parameters"
 
 
-def test_once_calibrated_a_solve_waits_for_the_samples_that_pay_for_it():
-    """With a good calibration held, new attitudes start a solve only once the samples added
-    since the last one have earned its CPU at max_cost_per_sample_s each; before (the first
-    minutes) only max_duty bounds them."""
-    res = SampleReservoir(20000)
-    reservoirs = {1: res}
+def test_full_reservoirs_solve_only_when_the_samples_since_pay_for_it():
+    """Once the reservoirs are full (at sea), new attitudes start a solve only when the samples
+    added since the last one have earned its CPU at max_cost_per_sample_s each; while they
+    fill (the first minutes) only max_duty bounds the solves."""
     s = SolveSchedule(min_period_s=5.0, refresh_s=300.0, min_samples=200,
                       max_cost_per_sample_s=1e-4, max_duty=0.01)
-    res.add(chunk(10.0, n=500), np.eye(3))
-    s.started(0.0, 10.0, reservoirs, "first")
-    s.cost(0.2)  # 0.2 s of CPU: 2000 samples at 100 µs each before the next, once calibrated
-    res.add(chunk(100.0, n=1000, t0_s=100.0), np.eye(3))  # a turn: new headings
-    assert s.due(100.0, 120.0, reservoirs, calibrated=False) == "new attitudes"
-    assert s.due(100.0, 120.0, reservoirs, calibrated=True) is None  # 1000 samples: not yet
-    res.add(chunk(200.0, n=999, t0_s=200.0), np.eye(3))
-    assert s.due(200.0, 220.0, reservoirs, calibrated=True) is None  # 1999
-    res.add(chunk(200.0, n=1, t0_s=230.0), np.eye(3))
-    assert s.due(240.0, 240.0, reservoirs, calibrated=True) == "new attitudes"  # 2000
+    filling, full = SampleReservoir(20000), SampleReservoir(1000)
+    for res in (filling, full):
+        res.add(chunk(10.0, n=1000), np.eye(3))
+        s.started(0.0, 10.0, {1: res}, "first")
+        s.cost(0.2)  # 0.2 s of CPU: 2000 samples at 100 µs each before the next, once full
+        res.add(chunk(100.0, n=1000, t0_s=100.0), np.eye(3))  # a turn: new headings
+    assert s.due(100.0, 120.0, {1: filling}) == "new attitudes"
+    assert s.due(100.0, 120.0, {1: full}) is None  # 1000 samples since: not yet
+    full.add(chunk(200.0, n=999, t0_s=200.0), np.eye(3))
+    assert s.due(200.0, 220.0, {1: full}) is None  # 1999
+    full.add(chunk(200.0, n=1, t0_s=230.0), np.eye(3))
+    assert s.due(240.0, 240.0, {1: full}) == "new attitudes"  # 2000
+    s.started(240.0, 240.0, {1: full}, "new attitudes")
     s.invalidate()  # changed parameters are solved for at once, paid or not
-    s.started(240.0, 240.0, reservoirs, "new attitudes")
-    s.invalidate()
-    assert s.due(300.0, 300.0, reservoirs, calibrated=True) == "parameters"
+    assert s.due(300.0, 300.0, {1: full}) == "parameters"
 
 
 def feed(collector, sim, until_s: float, rate_hz: float, every_s: float = 5.0,
