@@ -15,12 +15,13 @@ nothing changes between two solves. :class:`SolveSchedule` says a solve is due w
 and never sooner than ``min_period_s`` (wall clock) after the last one, nor sooner than the
 last solve's CPU time over ``max_duty`` of the vehicle's time (solves take at most that share
 of a core per second: 1 %, a solve of 1.5 s at most every 150 s). Once the reservoirs are
-full (``FULL`` of their capacity: at sea, new samples only replace kept ones), a solve for
-new attitudes or a refresh also waits until the samples added since the last one have earned
-its CPU at ``max_cost_per_sample_s`` each (10 µs: about 7 µs per message received with two
-compasses): the live loop's CPU per message stays bounded, solves included, at any stream
-rate — at 50 Hz a solve of 1.5 s of CPU comes at most every 12 min or so. While they fill (the
-first minutes: every solve sees much more than the last) only ``max_duty`` bounds them.
+full (``FULL`` of their capacity: at sea, new samples only replace kept ones), a refresh also
+waits until the samples added since the last solve have earned its CPU at
+``max_cost_per_sample_s`` each (10 µs: about 7 µs per message received with two compasses):
+at sea, where new attitude cells are rare (bounded by the attitudes a hull can take), the live
+loop's CPU per message stays bounded, solves included, at any stream rate — at 50 Hz a refresh
+of 1.5 s of CPU comes at most every 12 min or so. While they fill (the first minutes: every
+solve sees much more than the last) only ``max_duty`` bounds the refreshes.
 Times are arguments.
 """
 
@@ -65,14 +66,14 @@ class SolveSchedule:
             return "first"
         if self._invalid:
             return "parameters"
+        cells = sum(r.cells_seen for r in reservoirs.values())
+        if cells - self._cells >= max(1, math.ceil(self.new_cells_fraction * self._cells)):
+            return "new attitudes"
         added = sum(r.added for r in reservoirs.values())
         full = all(len(r) >= FULL * r.capacity for r in reservoirs.values()
                    if len(r) >= self.min_samples)
         if full and added - self._added < self.last_cost_s / self.max_cost_per_sample_s:
-            return None  # not yet earned by the samples since the last solve
-        cells = sum(r.cells_seen for r in reservoirs.values())
-        if cells - self._cells >= max(1, math.ceil(self.new_cells_fraction * self._cells)):
-            return "new attitudes"
+            return None  # a refresh not yet earned by the samples since the last solve
         if data_s - self._last_data_s >= self.refresh_s and added > self._added:
             return "refresh"
         return None

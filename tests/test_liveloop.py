@@ -67,27 +67,27 @@ def test_the_schedule_solves_on_new_attitudes_and_time_not_on_the_clock():
     assert s.due(600.0, 931.0, reservoirs) == "parameters"
 
 
-def test_full_reservoirs_solve_only_when_the_samples_since_pay_for_it():
-    """Once the reservoirs are full (at sea), new attitudes start a solve only when the samples
-    added since the last one have earned its CPU at max_cost_per_sample_s each; while they
-    fill (the first minutes) only max_duty bounds the solves."""
+def test_full_reservoirs_refresh_only_when_the_samples_since_pay_for_it():
+    """Once the reservoirs are full (at sea), a refresh (time alone, no new attitude) starts
+    only when the samples added since the last solve have earned its CPU at
+    max_cost_per_sample_s each; while they fill (the first minutes) it comes after refresh_s."""
     s = SolveSchedule(min_period_s=5.0, refresh_s=300.0, min_samples=200,
                       max_cost_per_sample_s=1e-4, max_duty=0.01)
     filling, full = SampleReservoir(20000), SampleReservoir(1000)
     for res in (filling, full):
         res.add(chunk(10.0, n=1000), np.eye(3))
         s.started(0.0, 10.0, {1: res}, "first")
-        s.cost(0.2)  # 0.2 s of CPU: 2000 samples at 100 µs each before the next, once full
-        res.add(chunk(100.0, n=1000, t0_s=100.0), np.eye(3))  # a turn: new headings
-    assert s.due(100.0, 120.0, {1: filling}) == "new attitudes"
-    assert s.due(100.0, 120.0, {1: full}) is None  # 1000 samples since: not yet
-    full.add(chunk(200.0, n=999, t0_s=200.0), np.eye(3))
-    assert s.due(200.0, 220.0, {1: full}) is None  # 1999
-    full.add(chunk(200.0, n=1, t0_s=230.0), np.eye(3))
-    assert s.due(240.0, 240.0, {1: full}) == "new attitudes"  # 2000
-    s.started(240.0, 240.0, {1: full}, "new attitudes")
-    s.invalidate()  # changed parameters are solved for at once, paid or not
-    assert s.due(300.0, 300.0, {1: full}) == "parameters"
+        s.cost(0.2)  # 0.2 s of CPU: 2000 samples at 100 µs each before a refresh, once full
+        res.add(chunk(10.0, n=1000, t0_s=100.0, seed=2), np.eye(3))  # the same attitudes
+    assert s.due(400.0, 400.0, {1: filling}) == "refresh"
+    assert s.due(400.0, 400.0, {1: full}) is None  # 1000 samples since: not yet
+    full.add(chunk(10.0, n=999, t0_s=200.0, seed=3), np.eye(3))
+    assert s.due(400.0, 400.0, {1: full}) is None  # 1999
+    full.add(chunk(10.0, n=1, t0_s=230.0, seed=4), np.eye(3))
+    assert s.due(400.0, 400.0, {1: full}) == "refresh"  # 2000
+    s.started(400.0, 400.0, {1: full}, "refresh")
+    full.add(chunk(100.0, n=500, t0_s=400.0), np.eye(3))  # a turn: new information, at once
+    assert s.due(500.0, 500.0, {1: full}) == "new attitudes"
 
 
 def feed(collector, sim, until_s: float, rate_hz: float, every_s: float = 5.0,
