@@ -15,13 +15,14 @@ nothing changes between two solves. :class:`SolveSchedule` says a solve is due w
 and never sooner than ``min_period_s`` (wall clock) after the last one, nor sooner than the
 last solve's CPU time over ``max_duty`` of the vehicle's time (solves take at most that share
 of a core per second: 1 %, a solve of 1.5 s at most every 150 s). Once the reservoirs are
-full (``FULL`` of their capacity: at sea, new samples only replace kept ones), a refresh also
-waits until the samples added since the last solve have earned its CPU at
-``max_cost_per_sample_s`` each (10 µs: about 7 µs per message received with two compasses):
-at sea, where new attitude cells are rare (bounded by the attitudes a hull can take), the live
-loop's CPU per message stays bounded, solves included, at any stream rate — at 50 Hz a refresh
-of 1.5 s of CPU comes at most every 12 min or so. While they fill (the first minutes: every
-solve sees much more than the last) only ``max_duty`` bounds the refreshes.
+full (``FULL`` of their capacity: at sea, new samples only replace kept ones), a refresh can
+also be made to wait until the samples added since the last solve have earned its CPU at
+``max_cost_per_sample_s`` each (10 µs would be about 7 µs per message received with two
+compasses, and a refresh of 1.5 s of CPU at most every 12 min or so at 50 Hz): at sea, where
+new attitude cells are rare, that bounds the live loop's CPU per message, solves included, at
+any stream rate. Off by default (0): the live push tests' timing has not been checked with it.
+While the reservoirs fill (the first minutes: every solve sees much more than the last) only
+``max_duty`` bounds the refreshes.
 Times are arguments.
 """
 
@@ -43,7 +44,7 @@ class SolveSchedule:
     refresh_s: float = 300.0  # the vehicle's time
     new_cells_fraction: float = 0.10
     max_duty: float = 0.01
-    max_cost_per_sample_s: float = 10e-6  # reservoirs full: solve CPU per sample added since
+    max_cost_per_sample_s: float = 0.0  # reservoirs full: refresh CPU per sample since; 0: off
     last_cost_s: float = 0.0  # CPU time of the last solve (:meth:`cost`)
     min_samples: int = 200
     _last_wall_s: float = -math.inf
@@ -72,7 +73,8 @@ class SolveSchedule:
         added = sum(r.added for r in reservoirs.values())
         full = all(len(r) >= FULL * r.capacity for r in reservoirs.values()
                    if len(r) >= self.min_samples)
-        if full and added - self._added < self.last_cost_s / self.max_cost_per_sample_s:
+        if full and self.max_cost_per_sample_s > 0 \
+                and added - self._added < self.last_cost_s / self.max_cost_per_sample_s:
             return None  # a refresh not yet earned by the samples since the last solve
         if data_s - self._last_data_s >= self.refresh_s and added > self._added:
             return "refresh"
