@@ -67,6 +67,29 @@ def test_the_schedule_solves_on_new_attitudes_and_time_not_on_the_clock():
     assert s.due(600.0, 931.0, reservoirs) == "parameters"
 
 
+def test_full_reservoirs_refresh_only_when_the_samples_since_pay_for_it():
+    """Once the reservoirs are full (at sea), a refresh (time alone, no new attitude) starts
+    only when the samples added since the last solve have earned its CPU at
+    max_cost_per_sample_s each; while they fill (the first minutes) it comes after refresh_s."""
+    s = SolveSchedule(min_period_s=5.0, refresh_s=300.0, min_samples=200,
+                      max_cost_per_sample_s=1e-4, max_duty=0.01)
+    filling, full = SampleReservoir(20000), SampleReservoir(1000)
+    for res in (filling, full):
+        res.add(chunk(10.0, n=1000), np.eye(3))
+        s.started(0.0, 10.0, {1: res}, "first")
+        s.cost(0.2)  # 0.2 s of CPU: 2000 samples at 100 µs each before a refresh, once full
+        res.add(chunk(10.0, n=1000, t0_s=100.0, seed=2), np.eye(3))  # the same attitudes
+    assert s.due(400.0, 400.0, {1: filling}) == "refresh"
+    assert s.due(400.0, 400.0, {1: full}) is None  # 1000 samples since: not yet
+    full.add(chunk(10.0, n=999, t0_s=200.0, seed=3), np.eye(3))
+    assert s.due(400.0, 400.0, {1: full}) is None  # 1999
+    full.add(chunk(10.0, n=1, t0_s=230.0, seed=4), np.eye(3))
+    assert s.due(400.0, 400.0, {1: full}) == "refresh"  # 2000
+    s.started(400.0, 400.0, {1: full}, "refresh")
+    full.add(chunk(100.0, n=500, t0_s=400.0), np.eye(3))  # a turn: new information, at once
+    assert s.due(500.0, 500.0, {1: full}) == "new attitudes"
+
+
 def feed(collector, sim, until_s: float, rate_hz: float, every_s: float = 5.0,
          each=lambda: None) -> int:
     """The simulator's packets, parsed as the link does (its framer), into the collector
@@ -151,7 +174,7 @@ def test_the_heading_output_has_no_gap_across_solves(tmp_path):
     and no value staler than that, while the companion solves several times (it used to stall
     0.5-1.1 s after every solve, then send 5-9° stale values). The output at 2 Hz: on this
     loaded 2-core machine the operating system alone delays a process by a few tenths of a
-    second now and then (benchmarks/live.py measures the gaps at 5 and 20 Hz)."""
+    second now and then (benchmarks/liveloop.py measures the gaps at 5 and 20 Hz)."""
     nvf_hz = 2.0
     heard: list[tuple[float, str, float]] = []  # (receipt, name or text, staleness s)
 
