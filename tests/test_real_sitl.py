@@ -94,7 +94,7 @@ def test_live_push_at_sea_pending_until_disarmed_then_heading_against_simstate(
             initial = await gcs.read(["COMPASS_OFS_X", "COMPASS_OFS_Y", "COMPASS_DIA_X"])
             companion = ap.CompanionProcess(
                 "--connect", sitl.url, "--rate-hz", f"{RATE_HZ:g}", "--push", "--reboot",
-                "--push-limit-deg", "0.3", "--solve-period-s", "1", "--state-dir", str(state))
+                "--push-limit-deg", "0.5", "--solve-period-s", "1", "--state-dir", str(state))
             try:
                 before = await gcs.record(60.0)
                 await companion.wait_for("PENDING: waiting to push: disarm", timeout_s=240.0)

@@ -147,19 +147,26 @@ def test_prediction_holds_on_ekf_like_reference_errors():
     assert np.all(d / p <= 3.0) and np.all(d / p >= 1.0 / 3.0), (d, p)
 
 
-def test_prediction_holds_on_reference_errors_larger_than_stated():
-    """The reference's random errors 2.5× the honest defaults (a rougher sea, a worse IMU),
-    not stated: the residuals show it (U8), and the prediction still holds over four voyages."""
-    delivered, predicted = [], []
-    for seed in range(20, 24):
-        s, truth = ship(n=N, seed=seed, turn_deg=360.0, errors=Errors().scaled(2.5))
-        r = calibrated(s)
-        assert r.fit.honest.reference_scale >= 1.5
-        delivered.append(delivered_deg(r.fit.model, truth))
-        predicted.append(r.observability.predicted_heading_error_deg)
+def holds_over_voyages(seeds, **voyage) -> list:
+    """The calibrations of one voyage sailed with each seed: the RMS delivered is within 2×
+    of the RMS predicted, and no voyage beyond 3×."""
+    results, delivered, predicted = [], [], []
+    for seed in seeds:
+        s, truth = ship(n=N, seed=seed, **voyage)
+        results.append(calibrated(s))
+        delivered.append(delivered_deg(results[-1].fit.model, truth))
+        predicted.append(results[-1].observability.predicted_heading_error_deg)
     d, p = np.array(delivered), np.array(predicted)
     assert np.sqrt(np.mean(d ** 2) / np.mean(p ** 2)) <= 2.0, (d, p)
     assert np.all(d / p <= 3.0), (d, p)
+    return results
+
+
+def test_prediction_holds_on_reference_errors_larger_than_stated():
+    """The reference's random errors 2.5× the honest defaults (a rougher sea, a worse IMU),
+    not stated: the residuals show it (U8), and the prediction still holds over four voyages."""
+    results = holds_over_voyages(range(20, 24), turn_deg=360.0, errors=Errors().scaled(2.5))
+    assert all(r.fit.honest.reference_scale >= 1.5 for r in results)
 
 
 def test_prediction_holds_with_a_tilt_coupled_to_the_turn():
@@ -168,16 +175,8 @@ def test_prediction_holds_with_a_tilt_coupled_to_the_turn():
     5 m/s, 20× ArduPilot SITL's EKF3) besides the EKF-like errors: the prediction holds over
     four voyages. (The fit absorbs most of such a tilt here, so the residuals hardly show it
     (U9); at 0.3 s and more the prediction under-claims.)"""
-    delivered, predicted = [], []
-    for seed in range(30, 34):
-        s, truth = ship(n=N, seed=seed, turn_deg=360.0, lat_deg=66.0, straight_fraction=0.25,
-                        errors=Errors(turn_coupling_s=0.1))
-        r = calibrated(s)
-        delivered.append(delivered_deg(r.fit.model, truth))
-        predicted.append(r.observability.predicted_heading_error_deg)
-    d, p = np.array(delivered), np.array(predicted)
-    assert np.sqrt(np.mean(d ** 2) / np.mean(p ** 2)) <= 2.0, (d, p)
-    assert np.all(d / p <= 3.0), (d, p)
+    holds_over_voyages(range(30, 34), turn_deg=360.0, lat_deg=66.0, straight_fraction=0.25,
+                       errors=Errors(turn_coupling_s=0.1))
 
 
 def test_a_perfect_reference_stated_as_such_is_not_penalised():
