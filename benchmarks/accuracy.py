@@ -139,8 +139,8 @@ def main() -> list[str]:
     with tempfile.TemporaryDirectory() as d:
         rows, kept = scenario_rows(Path(d))
         out = ["### Heading RMS on independent headings and tilts", "", *rows, "",
-               "### Seconds of rolling to reach a heading accuracy (the calibration of the first k s, "
-               "as the companion makes it: predicted counts only when accepted)", "",
+               "### Seconds of rolling to reach a heading accuracy (the calibration of the "
+               "first k s, as the companion makes it: predicted counts only when accepted)", "",
                *rolling_rows(kept)]
     print("\n".join(out))
     return out

@@ -276,9 +276,9 @@ def fixed_rows() -> list[str]:
 
 
 def table(results: list[tuple[str, dict[str, float]]]) -> list[str]:
-    rows = [f"| stream rate Hz, start | messages/s in | CPU µs/message (solves included) | CPU % of a "
-            f"core | solves in the window | HDG_MAG1 at {NVF_HZ:.0f} Hz: longest gap ms | its "
-            "staleness, max ms | latency median µs | latency p99 µs |",
+    rows = [f"| stream rate Hz, start | messages/s in | CPU µs/message (solves included) | "
+            f"CPU % of a core | solves in the window | HDG_MAG1 at {NVF_HZ:.0f} Hz: longest "
+            "gap ms | its staleness, max ms | latency median µs | latency p99 µs |",
             "|---|---|---|---|---|---|---|---|---|"]
     for start, r in results:
         rows.append(f"| {start} | {r['messages_per_s']:.0f} | {r['cpu_us_per_message']:.1f} | "

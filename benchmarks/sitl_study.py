@@ -245,9 +245,10 @@ def main(argv: list[str] | None = None) -> list[str]:
         print(f"no real-SITL logs in {', '.join(map(str, folders))} "
               "(benchmarks/record_sitl.py records them)")
         return []
-    out = ["| log | reference's errors | compass | reference | span s | headings ° | EKF yaw − truth ° at ψ̇ °/s | "
-           "vehicle before ° | predicted ° | companion ° | companion / predicted | "
-           "vehicle predicted ° | vehicle after ° | after / predicted | decision | status |",
+    out = ["| log | reference's errors | compass | reference | span s | headings ° | "
+           "EKF yaw − truth ° at ψ̇ °/s | vehicle before ° | predicted ° | companion ° | "
+           "companion / predicted | vehicle predicted ° | vehicle after ° | after / predicted | "
+           "decision | status |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     rows = []
     for tlog in logs:

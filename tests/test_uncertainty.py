@@ -78,8 +78,8 @@ def _sensitivities(rng, n=6000, hz=10.0):
 
 
 def test_reference_errors_larger_than_stated_are_read_from_the_residuals():
-    """(U8): residuals moved by roll/pitch errors 2.5× the stated σ give s² ≈ 6.25 (600 s: ±35 %); errors
-    at half the stated give the stated (s = 1: never below)."""
+    """(U8): residuals moved by roll/pitch errors 2.5× the stated σ give s² ≈ 6.25 (600 s:
+    ±35 %); errors at half the stated give the stated (s = 1: never below)."""
     rng = np.random.default_rng(2)
     t, jac, by_angle, rate = _sensitivities(rng)
     stated = uncertainty.ReferenceErrors.stated(vertical_drift_deg=0.0, yaw_source="none")

@@ -67,6 +67,13 @@ direction,
 residuals show beyond the stated reference errors counts, and a stated error the residuals
 cannot show (absorbed by the fit) counts too.
 
+(e) Terms held at the prior (the current calibration) are not known to PINNED: they carry that
+    calibration's own error δs_h (its spread σ₀, the loose prior's), and the free terms follow
+    it, ``δs_f = −A_ff⁻¹ A_fh δs_h``:
+
+        Σ_ff = A_ff⁻¹ (M_ff + Π_f Σ₀f Π_f + A_fh Σ₀h A_hf) A_ff⁻¹,
+        Σ_fh = −A_ff⁻¹ A_fh Σ₀h,   Σ_hh = Σ₀h                                         (U6)
+
 (f) The stated reference errors as the residuals show them. The stated σ of the reference's
     slow errors (the processes of (U4) with a correlation time) may be too small for this
     vehicle: an EKF in a rougher sea, a worse IMU. What the residuals vary by beyond their white
@@ -76,10 +83,11 @@ cannot show (absorbed by the fit) counts too.
 
     and the slow processes of (U4) and the bias of (U7) are counted at s² times their stated
     variance: the stated, and the excess (s² − 1) correlated at least as long as the residuals
-    (τ_r of (a): a slower wander than stated averages out more slowly). Never below the stated (the fit absorbs part of the errors, and a quiet residual
-    does not prove a good reference); above it whatever makes the residuals vary slowly (the
-    reference, or the magnetometer's own drift) is taken to move the fit as a reference error
-    would. ``Honest.reference_scale`` reports s.
+    (τ_r of (a): a slower wander than stated averages out more slowly). Never below the stated
+    (the fit absorbs part of the errors, and a quiet residual does not prove a good reference);
+    above it whatever makes the residuals vary slowly (the reference, or the magnetometer's own
+    drift) is taken to move the fit as a reference error would. ``Honest.reference_scale``
+    reports s.
 
 (g) A tilt coupled to the turn. A filter that misses part of the centripetal acceleration
     tilts its vertical towards the outside of a turn, ``δφ_i = κ r̄_i`` (r̄ the turn rate: the
@@ -97,13 +105,6 @@ cannot show (absorbed by the fit) counts too.
     ``κ* = κ̂ σ_κ0² / (σ_κ0² + σ_κ̂²)``, ``σ*² = σ_κ0² σ_κ̂² / (σ_κ0² + σ_κ̂²)``, and
     counted as a constant error of the regressors like the lag's:
     ``M_turn = (κ*² + σ*²) L Lᵀ``, ``L = Σ_i J_iᵀ u_i``.
-
-(e) Terms held at the prior (the current calibration) are not known to PINNED: they carry that
-    calibration's own error δs_h (its spread σ₀, the loose prior's), and the free terms follow
-    it, ``δs_f = −A_ff⁻¹ A_fh δs_h``:
-
-        Σ_ff = A_ff⁻¹ (M_ff + Π_f Σ₀f Π_f + A_fh Σ₀h A_hf) A_ff⁻¹,
-        Σ_fh = −A_ff⁻¹ A_fh Σ₀h,   Σ_hh = Σ₀h                                         (U6)
 
 Sizes are kept small: the sums run on an even subsample of at most HONEST_SAMPLES, each standing
 for ``thin`` samples (a correlated process's double sum scales by thin², a white one's by thin;
