@@ -10,9 +10,12 @@ RAW_IMU, SCALED_IMU2 and ATTITUDE at the rate asked; the companion's service run
 its solves scheduled as in ``companion run`` (on new information, in a worker thread). CPU is
 this process's CPU time, all its threads (reading, framing, the collector, flushes, solves,
 publishing), over the messages received in the window after a warm-up. The heading output is
-HDG_MAG1 (NAMED_VALUE_FLOAT) at ``NVF_HZ``: its longest gap between two sends, and its
-staleness — the time from the arrival of the magnetometer message it was made from (stamped
-as the link hands it over) to its send. Latency is the same per published heading.
+HDG_MAG1 (NAMED_VALUE_FLOAT) at ``--nvf-hz`` (the service's default, 5 Hz, unless told): its
+longest gap between two sends, and its staleness — the age of the magnetometer sample it was
+made from when it goes out, on the vehicle's clock (the send time less the sample's boot time
+and the smallest arrival-minus-boot-time offset of the window: time waiting in the socket
+counts, since the link reads once an output period). Latency is the time from the link's
+read of that sample (its arrival stamp) to the send.
 
 ``--sitl``: the same figures with the companion against the real ArduRover SITL of
 ``../shared/ardupilot-sitl`` at real time (started by the tests' harness,
@@ -58,7 +61,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-NVF_HZ = 20.0  # the heading output measured (the default is 5 Hz)
+NVF_HZ = service.RunConfig.nvf_hz  # the heading output measured (--nvf-hz)
 
 
 class TimedService(service.Service):
@@ -66,7 +69,8 @@ class TimedService(service.Service):
 
     count = 0
     latencies_s: list[float]
-    sends: list[tuple[float, float]]  # (monotonic send time, staleness s) of HDG_MAG1
+    sends: list[tuple[float, float]]  # (monotonic send time, wall send time - boot time s)
+    offset_s = math.inf  # the smallest arrival - boot time of compass 1's samples
 
     async def consume(self) -> None:
         self.latencies_s, self.sends, self._arrival = [], [], {}
@@ -81,6 +85,10 @@ class TimedService(service.Service):
             index = take(msg)
             if index:
                 self._arrival[index] = msg._timestamp
+                if index == 1:
+                    boot_s = (msg.time_usec * 1e-6 if msg.get_type() == "RAW_IMU"
+                              else msg.time_boot_ms * 1e-3)
+                    self.offset_s = min(self.offset_s, msg._timestamp - boot_s)
             return index
 
         link._dispatch, c.take = stamped, timed
@@ -91,7 +99,7 @@ class TimedService(service.Service):
         if h.index == 1:
             sent = time.time()
             self.latencies_s.append(sent - self._arrival[1])
-            self.sends.append((time.monotonic(), sent - self._arrival[1]))
+            self.sends.append((time.monotonic(), sent - h.boot_time_s))
 
 
 def start_sim(port: int, rate_hz: float, speedup: float = 1.0) -> subprocess.Popen:
@@ -163,6 +171,7 @@ async def measured(endpoint: str, rate_hz: float, seconds: float, warmup_s: floa
             cpu0, n0, wall0 = time.process_time(), svc.count, time.perf_counter()
             svc.latencies_s.clear()
             svc.sends.clear()
+            svc.offset_s = math.inf
             await asyncio.sleep(seconds)
             cpu, n, wall = time.process_time() - cpu0, svc.count - n0, time.perf_counter() - wall0
             lat = np.array(svc.latencies_s)
@@ -174,7 +183,7 @@ async def measured(endpoint: str, rate_hz: float, seconds: float, warmup_s: floa
             "cpu_percent": 100 * cpu / wall, "latency_median_us": 1e6 * float(np.median(lat)),
             "latency_p99_us": 1e6 * float(np.percentile(lat, 99)),
             "gap_max_s": float(np.diff(sends[:, 0]).max()),
-            "stale_max_s": float(sends[:, 1].max()),
+            "stale_max_s": float(sends[:, 1].max() - svc.offset_s),
             "solves": svc.collector.solves - solves0,
             "state": svc.collector.state.value if svc.collector else State.COLLECTING.value}
 
@@ -236,7 +245,7 @@ def fixed_costs() -> dict[str, float]:
         chunks.append(chunk)
     n = 27 * len(chunks)
 
-    async def paths() -> tuple[float, float]:
+    async def paths() -> tuple[float, float]:  # (the per-message path as live, unpaced)
         link = MavlinkLink("tcp:127.0.0.1:9")
         link._vehicle = (1, 1)
         sub = link.messages
@@ -413,9 +422,11 @@ if __name__ == "__main__":
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--nvf-hz", type=float, default=NVF_HZ, help="the heading output's rate")
     p.add_argument("--day-hours", type=float, default=0.0)
     p.add_argument("--day-speedup", type=float, default=100.0)
     p.add_argument("--sitl", action="store_true", help="also beside real ArduPilot SITL")
     p.add_argument("--push", action="store_true", help="also a live push at sea (simulator)")
     a = p.parse_args()
+    NVF_HZ = a.nvf_hz
     main(a.seconds, a.day_hours, a.day_speedup, a.sitl, a.push)

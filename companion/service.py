@@ -51,6 +51,9 @@ CUSTOM_ROTATION_PARAMS = [f"CUST_ROT{k}_{a}" for k in (1, 2) for a in ("ROLL", "
 STREAMS = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE")
 MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING = 5, 4
 MQTT_PERIOD_S = 0.2  # the heading topic's period
+# an output is due at 90 % of its period since the last: the link is read once a period
+# (consume), and two reads are a period apart give or take the event loop's jitter
+ON_TIME = 0.9
 
 
 @dataclass(frozen=True)
@@ -272,34 +275,41 @@ class Service:
         heading is made (and published) from each compass's latest sample when an output is
         due one. Nothing slow runs here (see solve_loop). A sample that waited longer than an
         output period since it arrived (the backlog of the start, while the parameters were
-        read) is collected but makes no heading: a stale heading is worse than none."""
+        read) is collected but makes no heading: a stale heading is worse than none.
+        The link is read once an output period (:meth:`MavlinkLink.pace`): the process is
+        woken for the outputs, not for every chunk the vehicle sends."""
         c = self.collector
         assert c is not None
         period_s, last = self.heading_period_s(), self._last_heading
         take, messages = c.take, self.link.messages
         latest: dict[int, float] = {}  # compass -> arrival of its latest sample in the batch
-        while True:
-            for msg in await messages.batch():
-                if not hasattr(msg, "_timestamp"):
-                    msg._timestamp = time.time()  # arrival time, as a tlog would record it
-                index = take(msg)
-                if index:
-                    latest[index] = msg._timestamp
-            if not latest:
-                continue
-            now, fresh = time.monotonic(), time.time() - period_s
-            for index, arrival in latest.items():
-                if arrival >= fresh and now - last.get(index, -math.inf) >= period_s:
-                    h = c.heading(index)
-                    if h is not None:
-                        last[index] = now
-                        self.publish(h, now)
-            latest.clear()
+        due_s = ON_TIME * period_s
+        self.link.pace(period_s)
+        try:
+            while True:
+                for msg in await messages.batch():
+                    if not hasattr(msg, "_timestamp"):
+                        msg._timestamp = time.time()  # arrival time, as a tlog records it
+                    index = take(msg)
+                    if index:
+                        latest[index] = msg._timestamp
+                if not latest:
+                    continue
+                now, fresh = time.monotonic(), time.time() - period_s
+                for index, arrival in latest.items():
+                    if arrival >= fresh and now - last.get(index, -math.inf) >= due_s:
+                        h = c.heading(index)
+                        if h is not None:
+                            last[index] = now
+                            self.publish(h, now)
+                latest.clear()
+        finally:
+            self.link.pace(0.0)
 
     def publish(self, h: Heading, now: float | None = None) -> None:
         self._headings[h.index] = h
         now = time.monotonic() if now is None else now
-        if now - self._last_nvf.get(h.index, 0.0) >= 1.0 / self.cfg.nvf_hz:
+        if now - self._last_nvf.get(h.index, 0.0) >= ON_TIME / self.cfg.nvf_hz:
             self._last_nvf[h.index] = now
             i = h.index
             with contextlib.suppress(Exception):  # one write for them all
@@ -314,7 +324,7 @@ class Service:
                                  h.heading_true_deg) else None,
                              variation_deg=h.declination_deg if math.isfinite(
                                  h.declination_deg) else None, valid=True)
-        if self.mqtt is not None and now - self._last_mqtt >= MQTT_PERIOD_S:
+        if self.mqtt is not None and now - self._last_mqtt >= ON_TIME * MQTT_PERIOD_S:
             self._last_mqtt = now
             self.mqtt.heading({"time": time.time(), "boot_time_s": h.boot_time_s, "compasses": [
                 {"index": x.index, "heading_mag_deg": x.heading_mag_deg,
@@ -334,7 +344,7 @@ class Service:
         c = self.collector
         assert c is not None
         while True:
-            await asyncio.sleep(min(1.0, 0.5 * self.cfg.solve_period_s))
+            await self.link.sleep(min(1.0, 0.5 * self.cfg.solve_period_s))
             if c.state == State.PUSHING:  # a push from the page: the vehicle's parameters are
                 continue  # changing under what is buffered (set_params drops it afterwards)
             if c.flush_due(self.cfg.solve_period_s):

@@ -12,6 +12,7 @@ Helpers here are shared with tests/test_push.py.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import pty
 import random
@@ -400,6 +401,76 @@ def test_serial_over_a_pty() -> None:
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
+    """MavlinkLink.pace over a real TCP socket: a vehicle sending a RAW_IMU every 10 ms is
+    read at most once a period (the bytes wait in the socket), every message still arrives in
+    order; a reply awaited (a subscription open) reads as the bytes come; link.sleep ends
+    with a read, half a period early at most."""
+    pace_s, window_s = 0.1, 1.5
+    sent: list[int] = []
+
+    async def vehicle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        mav = mavlink.MAVLink(None, 1, 1)
+        writer.write(mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
+                                          mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0).pack(mav))
+        k = 0
+        with contextlib.suppress(ConnectionError):
+            while True:
+                k += 1
+                sent.append(k)
+                writer.write(mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300, 0,
+                                                0).pack(mav))
+                await writer.drain()
+                await asyncio.sleep(0.01)
+
+    async def main() -> None:
+        server = await asyncio.start_server(vehicle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        reads: list[float] = []
+        got: list[int] = []
+        link = MavlinkLink(f"tcp:127.0.0.1:{port}", source_system=42)
+        feed = link._feed
+
+        def counted(data: bytes) -> None:
+            reads.append(time.monotonic())
+            feed(data)
+
+        link._feed = counted  # type: ignore[method-assign]
+        async with server, link:
+            await link.wait_vehicle(10.0)
+            link.pace(pace_s)
+            transport = link.transport
+            assert transport is not None and transport._pace_s == pytest.approx(pace_s)
+            with link.subscribe("RAW_IMU", maxsize=100_000) as inbox:
+                assert transport._pace_s == 0.0  # a reply awaited: unpaced
+            assert transport._pace_s == pytest.approx(pace_s)
+
+            async def collect() -> None:
+                while True:
+                    for msg in await link.messages.batch():
+                        if msg.get_type() == "RAW_IMU":
+                            got.append(msg.time_usec)
+
+            task = asyncio.create_task(collect())
+            await asyncio.sleep(0.5)
+            t0, n0 = time.monotonic(), len(reads)
+            await asyncio.sleep(window_s)
+            elapsed_s, paced_reads = time.monotonic() - t0, len(reads) - n0
+            t_sleep = time.monotonic()
+            await link.sleep(0.35)
+            slept_s = time.monotonic() - t_sleep
+            task.cancel()
+        chunks = len(sent)
+        assert paced_reads <= elapsed_s / pace_s + 2, (paced_reads, elapsed_s)
+        assert paced_reads < 0.5 * (elapsed_s / 0.01)  # far fewer than the vehicle's writes
+        assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
+        assert len(got) >= chunks - 0.6 / 0.01 - 50, (len(got), chunks)
+        assert 0.35 - 0.5 * pace_s - 0.01 <= slept_s <= 0.35 + 1.5 * pace_s + 1.0, slept_s
+        assert reads and min(abs(r - (t_sleep + slept_s)) for r in reads) < 0.2  # woken by one
+
+    run(main())
 
 
 def test_connect_refused_is_one_line_link_error() -> None:

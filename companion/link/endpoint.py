@@ -20,6 +20,7 @@ import asyncio
 import collections
 import errno
 import logging
+import math
 import os
 import re
 from collections.abc import Callable
@@ -34,6 +35,7 @@ _BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 5
           921600, 1000000, 1500000, 2000000, 3000000)
 _MAX_INBOX_BYTES = 1 << 20  # pause reading (TCP) / drop (UDP, serial) beyond this backlog
 _RECV_BYTES = 65536  # one TCP read at most (a MAVLink frame is at most 280 bytes)
+_SERIAL_READ_BYTES = 4096
 _MAX_OUTBOX_BYTES = 1 << 18  # serial: drop writes beyond this unsent backlog
 
 
@@ -165,9 +167,49 @@ class Transport:
     """Bytes in and out of one connection. :meth:`recv` waits for data and raises
     :class:`TransportClosed` at the end; :meth:`write` never blocks (it buffers or drops)."""
 
+    max_pace_s = 0.0  # how long this kind of connection can hold bytes back unread, unharmed
+
     def __init__(self, endpoint: Endpoint) -> None:
         self.endpoint = endpoint
         self._inbox = _Inbox()
+        self._pace_s = 0.0
+        self._held: asyncio.TimerHandle | None = None
+        self._next_read_s = -math.inf  # the event loop's clock
+
+    def pace(self, period_s: float) -> None:
+        """Read at most once every ``period_s`` (0: as the bytes arrive; a period over
+        :attr:`max_pace_s` in equal parts of at most that). Between two reads what arrives
+        waits in the kernel's buffer, and the process is woken once a period instead of once
+        a chunk: on this machine a wake-up costs some 100 µs of CPU, ten messages' worth.
+        With :meth:`deliver_to` only."""
+        if period_s <= 0 or self.max_pace_s <= 0:
+            self._pace_s = 0.0
+        else:
+            self._pace_s = period_s / max(1, math.ceil(period_s / self.max_pace_s))
+        if self._pace_s <= 0 and self._held is not None:
+            self._held.cancel()
+            self._let_read()
+
+    def _drained(self) -> None:
+        """A read took all that waited (it did not fill its buffer): paced, the next read
+        waits until the period since the last one is over."""
+        if self._pace_s > 0 and self._held is None and self._inbox.sink is not None \
+                and not self.closed:
+            loop = asyncio.get_running_loop()
+            self._pause_reading()
+            self._held = loop.call_at(max(self._next_read_s, loop.time()), self._let_read)
+
+    def _let_read(self) -> None:
+        self._held = None
+        self._next_read_s = asyncio.get_running_loop().time() + self._pace_s
+        if not self.closed:
+            self._resume_reading()
+
+    def _pause_reading(self) -> None:
+        pass
+
+    def _resume_reading(self) -> None:
+        pass
 
     async def recv(self) -> bytes:
         data = await self._inbox.get()
@@ -207,6 +249,9 @@ class Transport:
 
     def close(self) -> None:
         self._inbox.close(TransportClosed("closed"))
+        if self._held is not None:
+            self._held.cancel()
+            self._held = None
 
     def end(self, reason: str) -> None:
         """Declare the connection over for ``reason`` (what :meth:`recv` raises next)."""
@@ -222,12 +267,15 @@ class _TcpProtocol(asyncio.BufferedProtocol):
         self.transport: asyncio.Transport | None = None
         self.paused = False
         self._buffer = memoryview(bytearray(_RECV_BYTES))
+        self.drained: Callable[[], None] | None = None  # Transport._drained
 
     def get_buffer(self, sizehint: int) -> memoryview:
         return self._buffer
 
     def buffer_updated(self, nbytes: int) -> None:
         self.data_received(bytes(self._buffer[:nbytes]))
+        if nbytes < len(self._buffer) and self.drained is not None:
+            self.drained()
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         assert isinstance(transport, asyncio.Transport)
@@ -248,16 +296,26 @@ class _TcpProtocol(asyncio.BufferedProtocol):
 
 
 class TcpTransport(Transport):
+    max_pace_s = math.inf  # the sender waits while the socket is full (TCP flow control)
+
     def __init__(self, endpoint: Endpoint, transport: asyncio.Transport,
                  protocol: _TcpProtocol) -> None:
         super().__init__(endpoint)
         self._transport = transport
         self._protocol = protocol
         self._inbox = protocol.inbox
+        protocol.drained = self._drained
 
     def _after_recv(self) -> None:
         if self._protocol.paused:
             self._protocol.paused = False
+            self._transport.resume_reading()
+
+    def _pause_reading(self) -> None:
+        self._transport.pause_reading()
+
+    def _resume_reading(self) -> None:
+        if not self._protocol.paused:  # (not while the inbox is over its bound)
             self._transport.resume_reading()
 
     def write(self, data: bytes) -> None:
@@ -302,6 +360,9 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 
 class UdpTransport(Transport):
+    # not paced: asyncio reads a datagram a wake-up, and one held in the socket takes some
+    # 1 KiB of its receive buffer (208 KiB by default)
+
     def __init__(self, endpoint: Endpoint, transport: asyncio.DatagramTransport,
                  protocol: _UdpProtocol) -> None:
         super().__init__(endpoint)
@@ -344,11 +405,21 @@ class SerialTransport(Transport):
         self._loop = loop
         self._outbox = bytearray()
         self._writing = False
+        # the tty's input buffer is 4 KiB: at most 2 KiB of the line's bytes held back
+        self.max_pace_s = 2048 * 10 / (endpoint.baud or DEFAULT_BAUD)
         loop.add_reader(fd, self._on_readable)
+
+    def _pause_reading(self) -> None:
+        if self._fd >= 0:
+            self._loop.remove_reader(self._fd)
+
+    def _resume_reading(self) -> None:
+        if self._fd >= 0:
+            self._loop.add_reader(self._fd, self._on_readable)
 
     def _on_readable(self) -> None:
         try:
-            data = os.read(self._fd, 4096)
+            data = os.read(self._fd, _SERIAL_READ_BYTES)
         except BlockingIOError:
             return
         except OSError as exc:  # EIO when a USB adapter is unplugged
@@ -360,6 +431,8 @@ class SerialTransport(Transport):
             self._inbox.dropped_bytes += len(data)
         else:
             self._inbox.put(data)
+            if len(data) < _SERIAL_READ_BYTES:
+                self._drained()
 
     def write(self, data: bytes) -> None:
         if self.closed:

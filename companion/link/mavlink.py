@@ -31,6 +31,11 @@ What the link does in the background (one ``asyncio.TaskGroup``, cancelled on ex
   and puts a :class:`LinkEvent` ("reconnected", what was re-requested, the rates measured) on
   :attr:`MavlinkLink.events`.
 
+Paced (:meth:`MavlinkLink.pace`, what the live service asks for: its output period), the
+connection is read at most once a period while no reply is awaited, and the link's own timers
+(:meth:`MavlinkLink.sleep`) wake with those reads: the process is woken once a period, not
+once a chunk.
+
 Every decoded message goes to :attr:`MavlinkLink.messages` (bounded; when the consumer falls
 behind, the oldest are dropped and counted) and to any :meth:`MavlinkLink.subscribe` inbox whose
 types match — the parameter client and :meth:`MavlinkLink.command_long` listen that way without
@@ -41,7 +46,9 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import heapq
 import logging
+import math
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -112,6 +119,9 @@ STREAM_OF_MESSAGE: dict[int, int] = {
 REBOOT_STEP_S = 2.0
 TCP_SILENCE_S = 10.0  # at least: a TCP connection with no heartbeat for this long is lost
 ABSENT_S = 3.0  # how long a stream never heard is waited for once the others are measured
+# the longest paced read (MavlinkLink.pace): 0.2 s of 400 Hz streams is some 300 messages,
+# well within the messages' queue (1024)
+MAX_PACE_S = 0.2
 YIELD_EVERY = 32  # ``async for`` over a Subscription gives the loop back this often
 _CLOCK_MESSAGES = frozenset(("SYSTEM_TIME", "ATTITUDE"))
 
@@ -341,6 +351,8 @@ class MavlinkLink:
         self._restore_task: asyncio.Task[None] | None = None
         self._vehicle_boot_s: float | None = None  # the vehicle's clock on this connection
         self._outbox: list[bytes] = []  # named floats of this turn of the loop (one write)
+        self._pace_s = 0.0  # (pace)
+        self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []  # (sleep) a heap
 
     def _new_parser(self) -> Any:
         parser = SigningParser(self._signing)
@@ -747,8 +759,48 @@ class MavlinkLink:
 
     # --- background --------------------------------------------------------------------------
 
+    def pace(self, period_s: float) -> None:
+        """Read the connection at most once every ``period_s`` (0: as the bytes arrive; a
+        period over ``MAX_PACE_S`` in equal parts of at most that) while nobody waits for a
+        reply (no :meth:`subscribe` open: a parameter, a command acknowledged, rates
+        measured): a consumer that needs the messages once an output period is woken once a
+        period, not once a chunk. TCP and serial only (:meth:`Transport.pace`)."""
+        period_s = max(0.0, period_s)
+        self._pace_s = period_s / math.ceil(period_s / MAX_PACE_S) if period_s > 0 else 0.0
+        self._apply_pace()
+
+    async def sleep(self, delay_s: float) -> None:
+        """``asyncio.sleep``, but paced (:meth:`pace`) it ends with the first read from half
+        a period before ``delay_s`` on (a period after it at the latest, whatever is read):
+        periodic work wakes with the reads, not the process on its own for it."""
+        if self._pace_s <= 0:
+            await asyncio.sleep(delay_s)
+            return
+        loop = asyncio.get_running_loop()
+        woken = loop.create_future()
+        due_s = loop.time() + delay_s - 0.5 * self._pace_s
+        latest = loop.call_at(due_s + 1.5 * self._pace_s, _wake, woken)
+        heapq.heappush(self._sleepers, (due_s, id(woken), woken))
+        try:
+            await woken
+        finally:
+            latest.cancel()
+
+    def _wake_sleepers(self) -> None:
+        """After a read: the sleepers (:meth:`sleep`) whose time has come."""
+        sleepers = self._sleepers
+        if sleepers and sleepers[0][0] <= (now := asyncio.get_running_loop().time()):
+            while sleepers and sleepers[0][0] <= now:
+                _wake(heapq.heappop(sleepers)[2])
+
+    def _apply_pace(self) -> None:
+        if self._transport is not None:
+            waiting = len(self._subscriptions) > 1  # (the first: messages)
+            self._transport.pace(0.0 if waiting else self._pace_s)
+
     def _attach(self, transport: Transport) -> None:
         self._transport = transport
+        self._apply_pace()
         self._parser = self._new_parser()  # no half frame carried over from the last connection
         self._last_seq.clear()
         self._heard_on_connection = False
@@ -808,7 +860,7 @@ class MavlinkLink:
         tcp_silence_s = max(self.vehicle_timeout_s, TCP_SILENCE_S)
         since = time.monotonic()
         while True:
-            await asyncio.sleep(check_s)
+            await self.sleep(check_s)
             if not self.endpoint.is_stream:
                 if self._heard_on_connection and self.heartbeat_age_s > self.vehicle_timeout_s:
                     transport.end(f"no heartbeat from the vehicle for {self.vehicle_timeout_s:g} s")
@@ -833,6 +885,7 @@ class MavlinkLink:
                 self._dispatch(msg)
             except Exception:
                 log.exception("dispatching %s", msg.get_type())
+        self._wake_sleepers()
 
     def _dispatch(self, msg: Message) -> None:
         mtype = msg.get_type()
@@ -922,7 +975,7 @@ class MavlinkLink:
                         0, 0, mavlink.MAV_STATE_ACTIVE))
                 except LinkError as exc:
                     log.debug("heartbeat: %s", exc)
-            await asyncio.sleep(self.heartbeat_period_s)
+            await self.sleep(self.heartbeat_period_s)
 
     # for tests and diagnostics
     @property
@@ -944,11 +997,18 @@ class _SubscriptionScope:
         if self._link._closed:
             self._sub.close()
         self._link._subscriptions.add(self._sub)
+        self._link._apply_pace()  # a reply awaited: read as it comes
         return self._sub
 
     def __exit__(self, *exc: object) -> None:
         self._link._subscriptions.discard(self._sub)
         self._link._counts["dropped"] += self._sub.dropped
+        self._link._apply_pace()
+
+
+def _wake(future: asyncio.Future[None]) -> None:
+    if not future.done():
+        future.set_result(None)
 
 
 def _reason(exc: BaseException) -> str:
