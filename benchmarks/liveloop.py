@@ -19,8 +19,10 @@ read of that sample (its arrival stamp) to the send.
 
 ``--sitl``: the same figures with the companion against the real ArduRover SITL of
 ``../shared/ardupilot-sitl`` at real time (started by the tests' harness,
-tests/helpers/ardupilot_sitl.py: waves, compass 1 disturbed, armed and circling), every
-stream as SITL sends it; skipped with the reason where SITL is absent.
+tests/helpers/ardupilot_sitl.py; its ground station, in a process of its own so that its CPU
+is not counted: waves, compass 1 disturbed, armed and circling), every stream as SITL sends
+it (the messages the companion does not read counted too); skipped with the reason where SITL
+is absent.
 
 ``--day-hours``: the simulator at ``--day-speedup`` (``companion sitl --speedup``) over a real
 socket, the service here for that much simulated time: its resident memory over the day.
@@ -67,19 +69,13 @@ NVF_HZ = service.RunConfig.nvf_hz  # the heading output measured (--nvf-hz)
 class TimedService(service.Service):
     """The service, recording when each message arrived and when its heading went out."""
 
-    count = 0
     latencies_s: list[float]
     sends: list[tuple[float, float]]  # (monotonic send time, wall send time - boot time s)
     offset_s = math.inf  # the smallest arrival - boot time of compass 1's samples
 
     async def consume(self) -> None:
         self.latencies_s, self.sends, self._arrival = [], [], {}
-        link, c = self.link, self.collector
-        dispatch, take = link._dispatch, c.take
-
-        def stamped(msg):  # counted as the link hands it over (stamped on arrival by it)
-            self.count += 1
-            dispatch(msg)
+        take = self.collector.take
 
         def timed(msg):  # the arrival of each compass's latest sample
             index = take(msg)
@@ -91,7 +87,7 @@ class TimedService(service.Service):
                     self.offset_s = min(self.offset_s, msg._timestamp - boot_s)
             return index
 
-        link._dispatch, c.take = stamped, timed
+        self.collector.take = timed
         await super().consume()
 
     def publish(self, h, now=None) -> None:
@@ -168,12 +164,14 @@ async def measured(endpoint: str, rate_hz: float, seconds: float, warmup_s: floa
             solver = asyncio.create_task(svc.solve_loop())
             await asyncio.sleep(warmup_s)
             solves0 = svc.collector.solves
-            cpu0, n0, wall0 = time.process_time(), svc.count, time.perf_counter()
+            cpu0, n0, wall0 = time.process_time(), link.stats.messages_received, \
+                time.perf_counter()
             svc.latencies_s.clear()
             svc.sends.clear()
             svc.offset_s = math.inf
             await asyncio.sleep(seconds)
-            cpu, n, wall = time.process_time() - cpu0, svc.count - n0, time.perf_counter() - wall0
+            cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+            n = link.stats.messages_received - n0  # (those not decoded too: decode_only)
             lat = np.array(svc.latencies_s)
             sends = np.array(svc.sends)
             task.cancel()
@@ -199,20 +197,39 @@ def sitl_rows(seconds: float, rate_hz: float = 50.0) -> list[str]:
         return [f"Beside real SITL: skipped, {why}."]
     import tempfile
 
-    async def sea_and_measure(sim) -> dict[str, float]:
-        async with ap.Gcs(sim) as gcs:  # waves, compass 1 disturbed, armed, circling
-            await gcs.set_params({"ARMING_CHECK": 0.0, **ap.WAVES, **ap.injected_errors()})
-            await gcs.wait_gps()
-            await gcs.arm()
-            gcs.drive()
-            return await measured(sim.url, rate_hz, seconds, warmup_s=10.0)
-
     with tempfile.TemporaryDirectory() as d, \
             ap.ArduPilotSitl.start(Path(d), speedup=1.0) as sim:
-        r = asyncio.run(sea_and_measure(sim))
+        # the ground station in a process of its own (its CPU is not the companion's)
+        gcs = subprocess.Popen([sys.executable, "-c", GCS_CODE, sim.gcs_url], cwd=ROOT,
+                               env={**os.environ, "PYTHONPATH": f"{ROOT}:{ROOT / 'tests'}"},
+                               stdout=subprocess.PIPE, text=True)
+        try:
+            assert gcs.stdout is not None and gcs.stdout.readline().strip() == "driving", \
+                "the ground station did not arm and drive SITL"
+            r = asyncio.run(measured(sim.url, rate_hz, seconds, warmup_s=10.0))
+        finally:
+            gcs.terminate()
+            gcs.wait(30)
     return [f"Beside real ArduRover SITL (start-motorboat, real time, waves, circling; the "
             f"companion asks {rate_hz:g} Hz, SITL sends what it sends: all its streams), "
             f"{seconds:g} s window:", "", *table([("SITL, from nothing", r)])]
+
+
+GCS_CODE = """
+import asyncio, types, sys
+from helpers import ardupilot_sitl as ap
+
+async def main():  # waves, compass 1 disturbed, armed, circling
+    async with ap.Gcs(types.SimpleNamespace(gcs_url=sys.argv[1])) as gcs:
+        await gcs.set_params({"ARMING_CHECK": 0.0, **ap.WAVES, **ap.injected_errors()})
+        await gcs.wait_gps()
+        await gcs.arm()
+        gcs.drive()
+        print("driving", flush=True)
+        await asyncio.Event().wait()
+
+asyncio.run(main())
+"""
 
 
 def fixed_costs() -> dict[str, float]:

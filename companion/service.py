@@ -31,7 +31,7 @@ from companion.estimation.fit import FitError
 from companion.link.mavlink import MavlinkLink
 from companion.link.params import ParamClient
 from companion.link.statustext import send_statustext
-from companion.live import Collector, Heading, Progress, State
+from companion.live import WANTED, Collector, Heading, Progress, State
 from companion.pipeline import Calibration, Settings
 from companion.samples import CompassSamples, SampleReservoir
 from companion.vehicle_params import push_selection
@@ -285,6 +285,7 @@ class Service:
         latest: dict[int, float] = {}  # compass -> arrival of its latest sample in the batch
         due_s = ON_TIME * period_s
         self.link.pace(period_s)
+        self.link.decode_only(WANTED)  # (the link decodes what it reads itself, and replies)
         try:
             while True:
                 for msg in await messages.batch():
@@ -305,6 +306,7 @@ class Service:
                 latest.clear()
         finally:
             self.link.pace(0.0)
+            self.link.decode_only(None)
 
     def publish(self, h: Heading, now: float | None = None) -> None:
         self._headings[h.index] = h

@@ -473,6 +473,39 @@ def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
     run(main())
 
 
+def test_decode_only_counts_every_frame_and_delivers_what_is_read() -> None:
+    """MavlinkLink.decode_only: frames of other types are counted (by type, packets lost)
+    but not delivered; HEARTBEAT always is, and so is what an open subscription waits for."""
+    mav = mavlink.MAVLink(None, 1, 1)
+    link = MavlinkLink("tcp:127.0.0.1:9")
+
+    def chunk(k: int) -> bytes:
+        return (mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300, 0, 0).pack(mav)
+                + mav.statustext_encode(6, f"text {k}".encode()).pack(mav)
+                + mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
+                                       mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0).pack(mav))
+
+    def delivered() -> list[str]:
+        out = []
+        while (msg := link.messages.get_nowait()) is not None:
+            out.append(msg.get_type())
+        return out
+
+    link.decode_only(["RAW_IMU"])
+    link._feed(chunk(1) + chunk(2))
+    assert delivered() == ["RAW_IMU", "HEARTBEAT"] * 2
+    with link.subscribe("STATUSTEXT") as inbox:
+        link._feed(chunk(3))
+        assert inbox.get_nowait().text == "text 3"
+    assert delivered() == ["RAW_IMU", "STATUSTEXT", "HEARTBEAT"]
+    link._feed(chunk(4))
+    link.decode_only(None)
+    link._feed(chunk(5))
+    assert delivered() == ["RAW_IMU", "HEARTBEAT", "RAW_IMU", "STATUSTEXT", "HEARTBEAT"]
+    assert link.messages_by_type == {"RAW_IMU": 5, "STATUSTEXT": 5, "HEARTBEAT": 5}
+    assert link.stats.packets_lost == 0 and link.stats.crc_errors == 0
+
+
 def test_connect_refused_is_one_line_link_error() -> None:
     port = free_port(socket.SOCK_STREAM)
 

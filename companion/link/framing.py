@@ -9,10 +9,11 @@ and decodes the messages of :data:`FAST` (those the collector reads) with one ``
 :class:`FastMessage` — a named tuple with pymavlink's field names and accessors
 (``get_type``, ``get_srcSystem``, ...). Every other frame, and every signed frame whose
 signature does not check, is handed whole to pymavlink's parser, so what it decodes and how it
-rejects (BAD_DATA, ``Invalid signature``) are unchanged. The framing follows pymavlink's
-robust parsing: a frame whose CRC fails (counted ``crc_errors``) or whose flags are unknown
-(``bad_data``) is skipped one byte at a time, garbage before a marker is one ``bad_data``, and
-an incomplete frame waits for the next bytes.
+rejects (BAD_DATA, ``Invalid signature``) are unchanged — unless :attr:`Framer.decoded` names
+the ids worth decoding: a frame of another id is then only CRC-checked and counted. The
+framing follows pymavlink's robust parsing: a frame whose CRC fails (counted ``crc_errors``)
+or whose flags are unknown (``bad_data``) is skipped one byte at a time, garbage before a
+marker is one ``bad_data``, and an incomplete frame waits for the next bytes.
 
 Frame layouts (the 8-byte tlog stamp aside, as :mod:`companion.sources.fasttlog` reads them):
 MAVLink 1 ``FE len seq sys comp msgid payload crc[2]``; MAVLink 2 ``FD len incompat compat seq
@@ -99,12 +100,17 @@ class Framer:
     def __init__(self, slow: Callable[[bytes], list[Any] | None],
                  counts: collections.Counter[str],
                  check_signature: Callable[[bytes, int, int], bool] | None = None,
-                 signing_required: bool = False) -> None:
+                 signing_required: bool = False,
+                 skipped: Callable[[int, int, int, int], None] | None = None) -> None:
         self._slow = slow
         self._counts = counts
         self._check_signature = check_signature
         self._signing_required = signing_required
         self._buf = b""
+        # the message ids ``slow`` decodes (None: all); a frame of another id that is not in
+        # FAST is only CRC-checked and handed to ``skipped(msgid, seq, system, component)``
+        self.decoded: set[int] | None = None
+        self._skipped = skipped
 
     def feed(self, data: bytes) -> list[Any]:
         buf = self._buf + data if self._buf else bytes(data)
@@ -138,8 +144,10 @@ class Framer:
             if end > n:
                 break
             extra = crc_extra[msgid] if msgid < len(crc_extra) else -1
+            decoded = self.decoded
             if extra < 0:  # not in the dialect: pymavlink says what it is (UNKNOWN_...)
-                out += self._slow(buf[i:end]) or ()
+                if decoded is None or self._skipped is None:
+                    out += self._slow(buf[i:end]) or ()
                 i = end
                 continue
             body_end = i + header + length
@@ -148,8 +156,16 @@ class Framer:
                 self._counts["crc_errors"] += 1
                 i += 1  # resynchronise on the next marker, as pymavlink does
                 continue
-            frame = buf[i:end]
             decoder = decoders.get(msgid)
+            if decoder is None and decoded is not None and msgid not in decoded \
+                    and self._skipped is not None:
+                if v2:
+                    self._skipped(msgid, buf[i + 4], buf[i + 5], buf[i + 6])
+                else:
+                    self._skipped(msgid, buf[i + 2], buf[i + 3], buf[i + 4])
+                i = end
+                continue
+            frame = buf[i:end]
             fast = decoder is not None
             if flags & IFLAG_SIGNED:
                 fast = fast and self._check_signature is not None and self._check_signature(

@@ -14,7 +14,8 @@ What the link does in the background (one ``asyncio.TaskGroup``, cancelled on ex
   ``heartbeat_period_s`` — ArduPilot only routes to and streams for peers it has heard;
 - cuts received bytes into frames (:mod:`companion.link.framing`: RAW_IMU, SCALED_IMU2/3 and
   ATTITUDE decoded by a fast path, every other frame by pymavlink's parser, ``robust_parsing``);
-  CRC errors and garbage are counted in :attr:`MavlinkLink.stats`, never raised;
+  CRC errors and garbage are counted in :attr:`MavlinkLink.stats`, never raised; with
+  :meth:`MavlinkLink.decode_only` the frames of types nobody reads are counted, not decoded;
 - with ``signing_key`` (MAVLink 2 signing, :mod:`companion.link.signing`): signs everything it
   sends and drops every frame that is unsigned, wrongly signed or replayed — counted
   (``unsigned_rejected``, ``bad_signature``), never delivered; parsing goes on after them;
@@ -119,8 +120,10 @@ STREAM_OF_MESSAGE: dict[int, int] = {
 REBOOT_STEP_S = 2.0
 TCP_SILENCE_S = 10.0  # at least: a TCP connection with no heartbeat for this long is lost
 ABSENT_S = 3.0  # how long a stream never heard is waited for once the others are measured
-# the longest paced read (MavlinkLink.pace): 0.2 s of 400 Hz streams is some 300 messages,
-# well within the messages' queue (1024)
+# the longest paced read (MavlinkLink.pace). Whatever waits, one read takes 64 KiB at most
+# (endpoint._RECV_BYTES): some 1,600 of the 40-byte messages read at rate, within the
+# messages' queue (queue_size, 4096) whatever the vehicle's rate (a replay at 100x too); the
+# consumer runs between two reads
 MAX_PACE_S = 0.2
 YIELD_EVERY = 32  # ``async for`` over a Subscription gives the loop back this often
 _CLOCK_MESSAGES = frozenset(("SYSTEM_TIME", "ATTITUDE"))
@@ -134,6 +137,11 @@ def message_id(message: int | str) -> int:
     if mid is None:
         raise ValueError(f"no MAVLink message named {message!r}")
     return int(mid)
+
+
+def _message_id_or_none(name: str) -> int | None:
+    mid = getattr(mavlink, f"MAVLINK_MSG_ID_{name.upper()}", None)
+    return None if mid is None else int(mid)
 
 
 def message_name(mid: int) -> str:
@@ -303,7 +311,7 @@ class MavlinkLink:
                  source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
                  heartbeat_period_s: float = 1.0,
                  reconnect_backoff_s: tuple[float, float] = (0.5, 8.0),
-                 vehicle_timeout_s: float = 5.0, queue_size: int = 1024,
+                 vehicle_timeout_s: float = 5.0, queue_size: int = 4096,
                  connect_timeout_s: float = 5.0, signing_key: bytes | None = None,
                  signing_link_id: int = 0, restore_timeout_s: float = 30.0) -> None:
         self.endpoint = parse_endpoint(endpoint) if isinstance(endpoint, str) else endpoint
@@ -329,6 +337,9 @@ class MavlinkLink:
             self.mav.signing = self._signing
         self._warned_signing: set[str] = set()
         self._counts = collections.Counter[str]()
+        self._messages = Subscription(None, queue_size)
+        self._subscriptions: set[Subscription] = {self._messages}
+        self._decode_only: frozenset[str] | None = None  # (decode_only)
         self._parser = self._new_parser()
         self._transport: Transport | None = None
         self._task_group: asyncio.TaskGroup | None = None
@@ -336,8 +347,6 @@ class MavlinkLink:
         self._entered = False
         self._closed = False
         self._connected = asyncio.Event()
-        self._messages = Subscription(None, queue_size)
-        self._subscriptions: set[Subscription] = {self._messages}
         self._vehicle: tuple[int, int] | None = None
         self._vehicle_found = asyncio.Event()
         self._heartbeat: Message | None = None
@@ -360,7 +369,9 @@ class MavlinkLink:
             lambda frame, system, component: parser.check_signature(bytearray(frame), system,
                                                                     component))
         self._framer = Framer(parser.parse_buffer, self._counts, check,
-                              signing_required=self._signing is not None)
+                              signing_required=self._signing is not None,
+                              skipped=self._skipped)
+        self._apply_decoding()
         return parser
 
     # --- lifetime ----------------------------------------------------------------------------
@@ -903,15 +914,8 @@ class MavlinkLink:
                 self._reject(frame)
                 return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if src == (self.source_system, self.source_component):
-            return  # our own packets echoed back by a router
-        self._by_type[mtype] += 1  # (their sum: LinkStats.messages_received)
-        seq = msg.get_seq()
-        last = self._last_seq.get(src)
-        gap = (seq - last - 1) % 256 if last is not None else 0
-        if gap < 128:  # larger: a late or repeated packet, which neither counts nor moves on
-            self._counts["packets_lost"] += gap
-            self._last_seq[src] = seq
+        if not self._count(mtype, msg.get_seq(), src):
+            return
         if mtype == "HEARTBEAT":
             self._on_heartbeat(msg, src)
         elif mtype in _CLOCK_MESSAGES and src == self._vehicle:
@@ -921,6 +925,44 @@ class MavlinkLink:
             self._vehicle_boot_s = t
         for sub in self._subscriptions:
             sub.offer(msg)
+
+    def _count(self, mtype: str, seq: int, src: tuple[int, int]) -> bool:
+        """A message counted (by type, and the packets lost before it); False: our own."""
+        if src == (self.source_system, self.source_component):
+            return False  # our own packets echoed back by a router
+        self._by_type[mtype] += 1  # (their sum: LinkStats.messages_received)
+        last = self._last_seq.get(src)
+        gap = (seq - last - 1) % 256 if last is not None else 0
+        if gap < 128:  # larger: a late or repeated packet, which neither counts nor moves on
+            self._counts["packets_lost"] += gap
+            self._last_seq[src] = seq
+        return True
+
+    def _skipped(self, msgid: int, seq: int, system: int, component: int) -> None:
+        """A frame of a type nobody reads (:meth:`decode_only`): counted, not decoded."""
+        self._count(message_name(msgid), seq, (system, component))
+
+    def decode_only(self, types: Iterable[str] | None) -> None:
+        """Decode only messages of ``types`` (None: every one), those the link reads itself
+        (HEARTBEAT, the clock) and those of the :meth:`subscribe` inboxes open: the frames of
+        other types are cut, CRC-checked and counted (:attr:`stats`, by type, packets lost)
+        but neither decoded nor delivered. pymavlink decodes a message in some 100 µs of CPU
+        on this machine, and a vehicle sends many that the consumer never reads. Signed links
+        decode everything (the signature is checked by pymavlink's parser)."""
+        self._decode_only = None if types is None else frozenset(types)
+        self._apply_decoding()
+
+    def _apply_decoding(self) -> None:
+        wanted = self._decode_only
+        if wanted is None or self._signing is not None or any(
+                sub.types is None for sub in self._subscriptions if sub is not self._messages):
+            self._framer.decoded = None
+            return
+        names = {"HEARTBEAT", *_CLOCK_MESSAGES, *wanted}
+        for sub in self._subscriptions:
+            if sub.types is not None:
+                names |= sub.types
+        self._framer.decoded = {mid for mid in map(_message_id_or_none, names) if mid is not None}
 
     def _reject(self, frame: bytes) -> None:
         """A frame refused by signing: counted, said once per connection, never delivered."""
@@ -998,12 +1040,14 @@ class _SubscriptionScope:
             self._sub.close()
         self._link._subscriptions.add(self._sub)
         self._link._apply_pace()  # a reply awaited: read as it comes
+        self._link._apply_decoding()
         return self._sub
 
     def __exit__(self, *exc: object) -> None:
         self._link._subscriptions.discard(self._sub)
         self._link._counts["dropped"] += self._sub.dropped
         self._link._apply_pace()
+        self._link._apply_decoding()
 
 
 def _wake(future: asyncio.Future[None]) -> None:
