@@ -32,7 +32,7 @@ from companion.link.mavlink import MavlinkLink
 from companion.link.params import ParamClient
 from companion.link.statustext import send_statustext
 from companion.live import WANTED, Collector, Heading, Progress, State
-from companion.pipeline import Calibration, Settings
+from companion.pipeline import Calibration, CompassResult, Settings
 from companion.samples import CompassSamples, SampleReservoir
 from companion.vehicle_params import push_selection
 from companion.schedule import SolveSchedule
@@ -186,6 +186,7 @@ class Service:
         self.web: Any = None
         self.push_status: str | None = None
         self.pushed: dict[str, float] = {}
+        self.pushed_compasses: set[int] = set()
         self._last_nvf: dict[int, float] = {}
         self._last_mqtt = 0.0
         self._headings: dict[int, Heading] = {}
@@ -375,9 +376,9 @@ class Service:
             elif before in (State.COLLECTING, State.READY):
                 self.set_state(before)
             self.show(c.progress())
-            if cal is not None and c.state == State.READY and self.cfg.push \
-                    and self.push_status is None and self.pushable(cal):
-                await self.do_push(cal)
+            if cal is not None and c.state in (State.READY, State.VERIFIED) and self.cfg.push \
+                    and self.push_status in (None, "verified") and self.pushable(cal):
+                await self.do_push(cal)  # after a verified push: a compass come within the limit
 
     def persist_soon(self, cal: Calibration) -> None:
         """:meth:`persist` in the background, the latest calibration only (one at a time)."""
@@ -444,7 +445,12 @@ class Service:
         if not all(r.observability.heading_span_deg >= self.cfg.push_min_span_deg
                    for r in cal.compasses):
             return False  # the swing first; then compass by compass by the vehicle's figure
-        return bool(push_selection(cal.compasses, self.cfg.push_limit_deg)[0])
+        return bool(push_selection(self.unpushed(cal), self.cfg.push_limit_deg)[0])
+
+    def unpushed(self, cal: Calibration) -> list[CompassResult]:
+        """The compasses this run has not written yet: one left above the push limit is pushed
+        when it comes within it, one written is not written again."""
+        return [r for r in cal.compasses if r.index not in self.pushed_compasses]
 
     def push_dir(self) -> Path:
         """Where push backups and reports go: --backup-dir, else the state directory."""
@@ -456,7 +462,7 @@ class Service:
     def push_set(self, cal: Calibration) -> tuple[dict[str, float], list[str]]:
         """What a push of ``cal`` writes (compass by compass by the vehicle's figure, and the
         vehicle-wide part asked for) and why each compass left is left."""
-        wanted, left = push_selection(cal.compasses, self.cfg.push_limit_deg)
+        wanted, left = push_selection(self.unpushed(cal), self.cfg.push_limit_deg)
         if cal.vehicle is not None:
             wanted.update(cal.vehicle.written)  # --set-primary, --write-declination
         return wanted, left
@@ -493,7 +499,9 @@ class Service:
             return
         await self.refresh_params()  # keep undoing the *current* correction
         if result.status == "verified":
-            self.pushed = wanted
+            self.pushed.update(wanted)
+            self.pushed_compasses.update(r.index for r in cal.compasses if r.solution.params
+                                         and r.solution.params.keys() <= wanted.keys())
             self.set_state(State.VERIFIED, "parameters written and read back"
                            + (" (armed: compass by compass, EKF yaw reset)" if result.armed
                               else ""))

@@ -72,32 +72,66 @@ def after_rms(sim, params, cal=None) -> dict[int, float]:
         for c in truth["compasses"]}
 
 
-def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path):
+def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path, caplog):
+    """Every compass is written once it is predicted within the push limit: compass 1, noisier,
+    is left above the limit at the first push and goes in a push of its own later (or in the
+    same one, when the first solve after the swing comes late); each push verified, no compass
+    written twice, and every heading within the bar after."""
+    caplog.set_level(logging.INFO, "companion.service")
+    sims: list = []
+
+    def said() -> list[str]:
+        return [r.getMessage() for r in caplog.records]
+
+    def every_compass_verified() -> bool:
+        lines = said()
+        pushes = sum(line == "PUSHING" for line in lines)
+        return pushes > 0 and sum(line.startswith("VERIFIED") for line in lines) == pushes \
+            and all(any(line.startswith(f"push writes compass {c['index']}:") for line in lines)
+                    for c in sims[0].truth()["compasses"])
+
     async def body(url):
-        return await service.run(service.RunConfig(
+        stop = asyncio.Event()
+        task = asyncio.create_task(service.run(service.RunConfig(
             endpoint=url, push=True, reboot=True, push_limit_deg=0.05, solve_period_s=1.0,
             backup_dir=tmp_path / "backups", state_dir=tmp_path / "state", max_run_s=400.0,
-            stop_after=(State.VERIFIED, State.ROLLED_BACK),  # generous: a loaded machine
-            settings=PERFECT_SETTINGS))
+            stop_after=(State.ROLLED_BACK, State.FAILED, State.REFUSED),
+            settings=PERFECT_SETTINGS), stop))
+        await until(lambda: task.done() or every_compass_verified(), 400.0,
+                    "every compass pushed and verified", poll_s=0.5)  # generous: a loaded machine
+        stop.set()
+        return await task
 
-    sim, result = asyncio.run(with_sim(perfect("moderate_turn"), body))
-    assert result.state == State.VERIFIED and result.push_status == "verified"
+    sc = perfect("moderate_turn")  # compass 1 3.5x as noisy
+    sc = dataclasses.replace(sc, compasses=(dataclasses.replace(sc.compasses[0], noise_mG=7.0),
+                                            *sc.compasses[1:]))
+    sim, result = asyncio.run(with_sim(sc, body, before=sims.append))
+    assert result.state == State.VERIFIED and result.push_status == "verified", said()
     final = sim.params.snapshot()
     for name, value in result.pushed_params.items():
         assert np.float32(final[name]) == np.float32(value), name
     for index, rms in after_rms(sim, final).items():
         assert rms <= 0.05, (index, rms)  # the replay bar at moderate sea, perfect reference
-    # the backup holds the values from before the push
-    backups = list((tmp_path / "backups").glob("backup-*.param"))
-    assert len(backups) == 1
+    # a backup of the values from before each push, and no compass written twice
+    pushes = sum(line == "PUSHING" for line in said())
+    assert len(list((tmp_path / "backups").glob("backup-*.param"))) == pushes
+    for c in sim.truth()["compasses"]:
+        assert sum(line.startswith(f"push writes compass {c['index']}:")
+                   for line in said()) == 1, c["index"]
     # after the push the companion undoes the *new* correction: solving again on the same
-    # samples under the vehicle's new parameters gives the same parameters back
+    # samples under the vehicle's new parameters gives the same parameters back (the compasses
+    # of the last push: an earlier one was solved on samples since replaced)
+    lines = said()
+    last = lines[len(lines) - lines[::-1].index("PUSHING"):]
+    last_written = {c["index"] for c in sim.truth()["compasses"]
+                    if any(line.startswith(f"push writes compass {c['index']}:") for line in last)}
     c = result.collector
     assert c.params["COMPASS_OFS_X"] == pytest.approx(final["COMPASS_OFS_X"], abs=1e-3)
     cal = c.solve()
     assert all_params(cal) == {}  # do no harm: what was pushed is kept, nothing new proposed
     assert all(r.vehicle.decision == "keep" for r in cal.compasses)
-    again = {k: v for r in cal.compasses for k, v in r.vehicle.proposed.items()}
+    again = {k: v for r in cal.compasses if r.index in last_written
+             for k, v in r.vehicle.proposed.items()}
     common = set(again) & set(result.pushed_params)
     assert {n for n in common if "_OFS" in n or "_DIA" in n}  # the essentials are compared
     for name in common:
