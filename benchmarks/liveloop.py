@@ -3,7 +3,7 @@ output's gaps and staleness, memory over a simulated day, beside real ArduPilot 
 live push at sea (issue 16, item 3).
 
     python benchmarks/liveloop.py [--seconds 60] [--day-hours 24 --day-speedup 100] [--sitl]
-                                  [--push]
+                                  [--push] [--udp]
 
 The simulator runs in its own process (``companion sitl --listen``) at real time, streaming
 RAW_IMU, SCALED_IMU2 and ATTITUDE at the rate asked; the companion's service runs here, with
@@ -25,7 +25,11 @@ it (the messages the companion does not read counted too); skipped with the reas
 is absent.
 
 ``--day-hours``: the simulator at ``--day-speedup`` (``companion sitl --speedup``) over a real
-socket, the service here for that much simulated time: its resident memory over the day.
+socket, the service here for that much simulated time: its resident memory over the day, and
+its CPU per message in each interval, solves included.
+
+``--udp``: also at 50 and 400 Hz over UDP (``udpin``), the simulator sending a datagram a
+message as mavlink-router does.
 
 ``--push``: ``companion run --push --reboot`` against the simulator at 40× until the push is
 verified, scored on the simulator's truth.
@@ -98,11 +102,17 @@ class TimedService(service.Service):
             self.sends.append((time.monotonic(), sent - h.boot_time_s))
 
 
-def start_sim(port: int, rate_hz: float, speedup: float = 1.0) -> subprocess.Popen:
-    """The simulator in its own process, once it listens (a loaded machine: up to 60 s)."""
+def start_sim(port: int, rate_hz: float, speedup: float = 1.0,
+              udp: bool = False) -> subprocess.Popen:
+    """The simulator in its own process, once it listens (a loaded machine: up to 60 s);
+    ``udp``: sending a datagram a message to ``port`` (``udpout:``, as mavlink-router does)."""
+    where = ["--connect", f"udpout:127.0.0.1:{port}"] if udp else \
+        ["--listen", f"tcp:127.0.0.1:{port}"]
     proc = subprocess.Popen([sys.executable, "-m", "sitl", "--scenario", "moderate_turn",
-                             "--listen", f"tcp:127.0.0.1:{port}", "--speedup", str(speedup)],
+                             *where, "--speedup", str(speedup)],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if udp:
+        return proc  # (the companion waits for its heartbeat)
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:
         with socket.socket() as s:
@@ -128,16 +138,17 @@ async def warm_state(state_dir: Path, rate_hz: float, sim_s: float = 900.0,
 
 
 async def measure(rate_hz: float, seconds: float, warmup_s: float = 5.0,
-                  state_dir: Path | None = None, page=None) -> dict[str, float]:
+                  state_dir: Path | None = None, page=None, udp: bool = False
+                  ) -> dict[str, float]:
     """At real time; from the samples in ``state_dir`` (a companion at sea a while), else
     from nothing (the first minute: solves come often while every sample is new). ``page``:
     None, or a function called with the live page's URL once it is served (a browser to open
     it: benchmarks/web.py); the page is served only then."""
     port = free_port()
-    sim = start_sim(port, rate_hz)
+    sim = start_sim(port, rate_hz, udp=udp)
     try:
-        return await measured(f"tcp:127.0.0.1:{port}", rate_hz, seconds, warmup_s, state_dir,
-                              page)
+        return await measured(f"{'udpin' if udp else 'tcp'}:127.0.0.1:{port}", rate_hz,
+                              seconds, warmup_s, state_dir, page)
     finally:
         sim.terminate()
         sim.wait(10)
@@ -319,12 +330,16 @@ def rss_mb() -> float:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-async def day(hours: float, speedup: float, samples: int = 12) -> list[tuple[float, float, int]]:
-    """(simulated h, RSS MB, rows buffered) over ``hours`` against the simulator at
-    ``speedup`` over a real socket, the service as ``companion run`` runs it."""
+async def day(hours: float, speedup: float, samples: int = 12
+              ) -> list[tuple[float, float, int, float, int]]:
+    """(simulated h, RSS MB, rows buffered, CPU µs per message over the interval, solves in
+    it) over ``hours`` against the simulator at ``speedup`` over a real socket, the service as
+    ``companion run`` runs it. CPU is this process's, all its threads, solves included; at
+    ``speedup`` the link reads bigger chunks than at real time (fewer wake-ups a message), but
+    the solves follow the vehicle's time, so their share per message is as at sea."""
     port = free_port()
     sim = start_sim(port, 20.0, speedup)
-    rows: list[tuple[float, float, int]] = []
+    rows: list[tuple[float, float, int, float, int]] = []
     try:
         cfg = service.RunConfig(endpoint=f"tcp:127.0.0.1:{port}")
         async with service.MavlinkLink(cfg.endpoint) as link:
@@ -333,13 +348,17 @@ async def day(hours: float, speedup: float, samples: int = 12) -> list[tuple[flo
             c = svc.collector
             tasks = [asyncio.create_task(svc.consume()), asyncio.create_task(svc.solve_loop())]
             step_h = hours / samples
+            cpu0, n0, solves0 = time.process_time(), link.stats.messages_received, c.solves
             while not rows or rows[-1][0] < hours - 1e-6:
                 while c.boot_time_s < (len(rows) + 1) * step_h * 3600.0:
                     await asyncio.sleep(0.5)
-                rows.append((c.boot_time_s / 3600.0, rss_mb(), c.buffered()))
+                cpu, n = time.process_time(), link.stats.messages_received
+                rows.append((c.boot_time_s / 3600.0, rss_mb(), c.buffered(),
+                             1e6 * (cpu - cpu0) / max(1, n - n0), c.solves - solves0))
+                cpu0, n0, solves0 = cpu, n, c.solves
                 print(f"{rows[-1][0]:.2f} simulated h: RSS {rows[-1][1]:.0f} MB, "
-                      f"{rows[-1][2]} rows buffered, {c.solves} solves", file=sys.stderr,
-                      flush=True)
+                      f"{rows[-1][2]} rows buffered, {rows[-1][3]:.1f} µs CPU/message, "
+                      f"{rows[-1][4]} solves", file=sys.stderr, flush=True)
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
@@ -408,7 +427,7 @@ def push_rows() -> list[str]:
 
 
 def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100.0,
-         beside_sitl: bool = False, push: bool = False) -> list[str]:
+         beside_sitl: bool = False, push: bool = False, udp: bool = False) -> list[str]:
     import tempfile
 
     results = []
@@ -418,6 +437,9 @@ def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100
                 asyncio.run(warm_state(Path(d), rate))
             r = asyncio.run(measure(rate, seconds, state_dir=Path(d) if warm else None))
         results.append((f"{rate:.0f}, {'at sea 15 min' if warm else 'from nothing'}", r))
+    for rate in (50.0, 400.0) if udp else ():
+        results.append((f"{rate:.0f}, from nothing, UDP (a datagram a message)",
+                        asyncio.run(measure(rate, seconds, udp=True))))
     rows = table(results) + ["", *fixed_rows()]
     print("\n".join(rows), flush=True)
     if beside_sitl:
@@ -428,8 +450,9 @@ def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100
         d = asyncio.run(day(day_hours, day_speedup))
         rows += ["", f"Memory over {day_hours:g} simulated hours (`companion sitl --speedup "
                  f"{day_speedup:g}`, real socket, 20 Hz streams):", "",
-                 "| simulated h | RSS MB | rows buffered |", "|---:|---:|---:|",
-                 *(f"| {h:.1f} | {m:.0f} | {b:,} |" for h, m, b in d)]
+                 "| simulated h | RSS MB | rows buffered | CPU µs/message in the interval "
+                 "(solves included) | solves in it |", "|---:|---:|---:|---:|---:|",
+                 *(f"| {h:.1f} | {m:.0f} | {b:,} | {u:.1f} | {k} |" for h, m, b, u, k in d)]
     print("\n".join(rows))
     return rows
 
@@ -444,6 +467,8 @@ if __name__ == "__main__":
     p.add_argument("--day-speedup", type=float, default=100.0)
     p.add_argument("--sitl", action="store_true", help="also beside real ArduPilot SITL")
     p.add_argument("--push", action="store_true", help="also a live push at sea (simulator)")
+    p.add_argument("--udp", action="store_true",
+                   help="also over UDP (udpin), the simulator sending a datagram a message")
     a = p.parse_args()
     NVF_HZ = a.nvf_hz
-    main(a.seconds, a.day_hours, a.day_speedup, a.sitl, a.push)
+    main(a.seconds, a.day_hours, a.day_speedup, a.sitl, a.push, a.udp)

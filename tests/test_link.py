@@ -403,6 +403,27 @@ def test_serial_over_a_pty() -> None:
         os.close(slave)
 
 
+def count_reads(link: MavlinkLink) -> list[float]:
+    """When the link's transport hands it bytes (the list filled as it reads)."""
+    reads: list[float] = []
+    feed = link._feed
+
+    def counted(data: bytes) -> None:
+        reads.append(time.monotonic())
+        feed(data)
+
+    link._feed = counted  # type: ignore[method-assign]
+    return reads
+
+
+async def collect_raw_imu(link: MavlinkLink, got: list[int]) -> None:
+    """The RAW_IMU stamps the link delivers, in order, into ``got`` (until cancelled)."""
+    while True:
+        for msg in await link.messages.batch():
+            if msg.get_type() == "RAW_IMU":
+                got.append(msg.time_usec)
+
+
 def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
     """MavlinkLink.pace over a real TCP socket: a vehicle sending a RAW_IMU every 10 ms is
     read at most once a period (the bytes wait in the socket), every message still arrives in
@@ -428,32 +449,22 @@ def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
     async def main() -> None:
         server = await asyncio.start_server(vehicle, "127.0.0.1", 0)
         port = server.sockets[0].getsockname()[1]
-        reads: list[float] = []
         got: list[int] = []
         link = MavlinkLink(f"tcp:127.0.0.1:{port}", source_system=42)
-        feed = link._feed
-
-        def counted(data: bytes) -> None:
-            reads.append(time.monotonic())
-            feed(data)
-
-        link._feed = counted  # type: ignore[method-assign]
+        reads = count_reads(link)
         async with server, link:
             await link.wait_vehicle(10.0)
             link.pace(pace_s)
             transport = link.transport
             assert transport is not None and transport._pace_s == pytest.approx(pace_s)
-            with link.subscribe("RAW_IMU", maxsize=100_000) as inbox:
+            with link.subscribe("RAW_IMU", maxsize=100_000):
                 assert transport._pace_s == 0.0  # a reply awaited: unpaced
+                t1, n1 = time.monotonic(), len(reads)
+                await asyncio.sleep(0.5)
+                unpaced_s, unpaced_reads = time.monotonic() - t1, len(reads) - n1
             assert transport._pace_s == pytest.approx(pace_s)
 
-            async def collect() -> None:
-                while True:
-                    for msg in await link.messages.batch():
-                        if msg.get_type() == "RAW_IMU":
-                            got.append(msg.time_usec)
-
-            task = asyncio.create_task(collect())
+            task = asyncio.create_task(collect_raw_imu(link, got))
             await asyncio.sleep(0.5)
             t0, n0 = time.monotonic(), len(reads)
             await asyncio.sleep(window_s)
@@ -463,12 +474,66 @@ def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
             slept_s = time.monotonic() - t_sleep
             task.cancel()
         chunks = len(sent)
+        # unpaced: read as the bytes come (a write every 10 ms), not once a period
+        assert unpaced_reads >= 2 * unpaced_s / pace_s, (unpaced_reads, unpaced_s)
         assert paced_reads <= elapsed_s / pace_s + 2, (paced_reads, elapsed_s)
         assert paced_reads < 0.5 * (elapsed_s / 0.01)  # far fewer than the vehicle's writes
         assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
         assert len(got) >= chunks - 0.6 / 0.01 - 50, (len(got), chunks)
         assert 0.35 - 0.5 * pace_s - 0.01 <= slept_s <= 0.35 + 1.5 * pace_s + 1.0, slept_s
         assert reads and min(abs(r - (t_sleep + slept_s)) for r in reads) < 0.2  # woken by one
+
+    run(main())
+
+
+def test_paced_udp_reads_every_datagram_waiting_once_a_period() -> None:
+    """UDP paced too (udpout to a vehicle sending a RAW_IMU datagram every 10 ms): once the
+    datagrams' rate is measured (a second), the link reads at most once a period, every
+    datagram that waited in one callback, and every message arrives, in order."""
+    pace_s, window_s = 0.1, 1.5
+    mav = mavlink.MAVLink(None, 1, 1)
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.setblocking(False)
+
+    async def send(loop: asyncio.AbstractEventLoop) -> None:
+        _, peer = await loop.sock_recvfrom(vehicle, 1024)  # the link's first heartbeat
+        k = 0
+        while True:
+            k += 1
+            if k % 100 == 1:
+                vehicle.sendto(mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
+                                                    mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                                                    0).pack(mav), peer)
+            vehicle.sendto(mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300, 0,
+                                              0).pack(mav), peer)
+            await asyncio.sleep(0.01)
+
+    async def main() -> None:
+        got: list[int] = []
+        link = MavlinkLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", source_system=42)
+        reads = count_reads(link)
+        sender = asyncio.create_task(send(asyncio.get_running_loop()))
+        async with link:
+            await link.wait_vehicle(10.0)
+
+            task = asyncio.create_task(collect_raw_imu(link, got))
+            link.pace(pace_s)
+            transport = link.transport
+            assert transport is not None
+            await until(lambda: transport._pace_s > 0, 10.0, "the datagrams' rate measured")
+            assert transport._pace_s == pytest.approx(pace_s)  # 100 a second: far within
+            t0, n0, k0 = time.monotonic(), len(reads), len(got)
+            await asyncio.sleep(window_s)
+            elapsed_s, paced_reads, received = time.monotonic() - t0, len(reads) - n0, \
+                len(got) - k0
+            task.cancel()
+            sender.cancel()
+        vehicle.close()
+        assert paced_reads <= elapsed_s / pace_s + 2, (paced_reads, elapsed_s)
+        assert received >= 0.5 * elapsed_s / 0.01  # (the sender is late on a loaded machine)
+        assert paced_reads < 0.3 * received, (paced_reads, received)  # several datagrams a read
+        assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
 
     run(main())
 

@@ -9,20 +9,23 @@ write them, and the asyncio byte transports behind them.
                                 optional)
 ==============================  ==============================================================
 
-A transport moves bytes and nothing else: it never blocks the event loop (sockets through
-asyncio protocols, the serial port through ``O_NONBLOCK`` + ``loop.add_reader``) and reports the
-end of the connection by raising :class:`TransportClosed` from :meth:`Transport.recv`.
+A transport moves bytes and nothing else: it never blocks the event loop (TCP through an
+asyncio protocol, UDP sockets and the serial port through ``O_NONBLOCK`` + ``loop.add_reader``)
+and reports the end of the connection by raising :class:`TransportClosed` from
+:meth:`Transport.recv`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import errno
 import logging
 import math
 import os
 import re
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -36,6 +39,8 @@ _BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 5
 _MAX_INBOX_BYTES = 1 << 20  # pause reading (TCP) / drop (UDP, serial) beyond this backlog
 _RECV_BYTES = 65536  # one TCP read at most (a MAVLink frame is at most 280 bytes)
 _SERIAL_READ_BYTES = 4096
+_UDP_RCVBUF_BYTES = 4 << 20  # asked for; the kernel caps it at net.core.rmem_max
+_UDP_DATAGRAM_COST_BYTES = 1024  # of the receive buffer, a short datagram held
 _MAX_OUTBOX_BYTES = 1 << 18  # serial: drop writes beyond this unsent backlog
 
 
@@ -328,72 +333,109 @@ class TcpTransport(Transport):
         self._transport.abort()
 
 
-class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, inbox: _Inbox, reply_to_sender: bool) -> None:
-        self.inbox = inbox
-        self.reply_to_sender = reply_to_sender
-        self.peer: tuple[str, int] | None = None
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        # asyncio receives every datagram into a fresh 256 KiB buffer (some 40 µs a read on
-        # this machine); no datagram is longer than 64 KiB
-        if isinstance(getattr(transport, "max_size", None), int):
-            transport.max_size = _RECV_BYTES  # type: ignore[attr-defined]
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        if self.reply_to_sender:
-            if addr != self.peer:
-                log.debug("udpin: replying to %s:%s", *addr[:2])
-            self.peer = addr
-        if self.inbox.size > _MAX_INBOX_BYTES:
-            self.inbox.dropped_bytes += len(data)
-            return
-        self.inbox.put(data)
-
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable and friends: nobody listens (yet). The vehicle's silence, not
-        # this, decides that the link is lost.
-        log.debug("udp: %s", exc)
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self.inbox.close(exc)
-
-
 class UdpTransport(Transport):
-    # not paced: asyncio reads a datagram a wake-up, and one held in the socket takes some
-    # 1 KiB of its receive buffer (208 KiB by default)
+    """A non-blocking UDP socket of our own, read by the event loop's reader callback: one
+    callback reads every datagram waiting (asyncio's datagram transport reads one a wake-up),
+    and paced (:meth:`Transport.pace`) they wait in the socket's receive buffer meanwhile. A
+    datagram held there takes some 1 KiB of it however short (830 B measured for a 40-byte one,
+    256 in the default 208 KiB), and UDP has no flow control: the period is bounded by what the
+    buffer holds at the rate datagrams come (:attr:`max_pace_s`, measured), a quarter of it."""
 
-    def __init__(self, endpoint: Endpoint, transport: asyncio.DatagramTransport,
-                 protocol: _UdpProtocol) -> None:
+    def __init__(self, endpoint: Endpoint, sock: socket.socket,
+                 loop: asyncio.AbstractEventLoop) -> None:
         super().__init__(endpoint)
-        self._transport = transport
-        self._protocol = protocol
-        self._inbox = protocol.inbox
+        self._sock = sock
+        self._loop = loop
+        self._reply_to_sender = endpoint.kind == "udpin"
+        self._peer: tuple[str, int] | None = None if self._reply_to_sender \
+            else (endpoint.host, endpoint.port)
+        with contextlib.suppress(OSError):  # the kernel caps it at net.core.rmem_max
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _UDP_RCVBUF_BYTES)
+        rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)  # (Linux: twice that
+        self._capacity = max(1, rcvbuf // _UDP_DATAGRAM_COST_BYTES)  # asked) datagrams held
+        self.max_pace_s = 0.0  # not paced until the datagrams' rate is known
+        self._asked_pace_s = 0.0
+        self._window_s, self._window_n = loop.time(), 0
+        loop.add_reader(sock.fileno(), self._on_readable)
+
+    def pace(self, period_s: float) -> None:
+        self._asked_pace_s = period_s
+        super().pace(period_s)
 
     @property
     def peer(self) -> tuple[str, int] | None:
         """Where datagrams go: the last sender (udpin) or the fixed remote (udpout)."""
-        if self._protocol.reply_to_sender:
-            return self._protocol.peer
-        return (self.endpoint.host, self.endpoint.port)
+        return self._peer
 
     @property
     def local_address(self) -> tuple[str, int]:
-        addr = self._transport.get_extra_info("sockname")
+        addr = self._sock.getsockname()
         return (str(addr[0]), int(addr[1]))
+
+    def _pause_reading(self) -> None:
+        if self._sock.fileno() >= 0:
+            self._loop.remove_reader(self._sock.fileno())
+
+    def _resume_reading(self) -> None:
+        if self._sock.fileno() >= 0:
+            self._loop.add_reader(self._sock.fileno(), self._on_readable)
+
+    def _on_readable(self) -> None:
+        chunks: list[bytes] = []
+        addr = None
+        for _ in range(self._capacity):  # what was held, and no more (a sender may not stop)
+            try:
+                data, addr = self._sock.recvfrom(_RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # ICMP port unreachable and friends: nobody listens (yet);
+                log.debug("udp: %s", exc)  # the vehicle's silence decides the link is lost
+                break
+            chunks.append(data)
+        if self._reply_to_sender and addr is not None and addr != self._peer:
+            log.debug("udpin: replying to %s:%s", *addr[:2])
+            self._peer = addr
+        if chunks:
+            data = b"".join(chunks)  # (MAVLink frames delimit themselves: one stream)
+            if self._inbox.size > _MAX_INBOX_BYTES:
+                self._inbox.dropped_bytes += len(data)
+            else:
+                self._inbox.put(data)
+        self._measure_rate(len(chunks))
+        if len(chunks) < self._capacity:
+            self._drained()
+
+    def _measure_rate(self, datagrams: int) -> None:
+        """The datagrams' rate over the last second or more, and the read period it allows."""
+        self._window_n += datagrams
+        elapsed_s = self._loop.time() - self._window_s
+        if elapsed_s >= 1.0:
+            rate_hz = self._window_n / elapsed_s
+            self.max_pace_s = 0.25 * self._capacity / max(rate_hz, 1.0)
+            self._window_s, self._window_n = self._loop.time(), 0
+            if self._asked_pace_s > 0:
+                super().pace(self._asked_pace_s)
 
     def write(self, data: bytes) -> None:
         if self.closed:
             raise TransportClosed("socket closed")
-        if self._protocol.reply_to_sender:
-            if self._protocol.peer is not None:  # nobody has spoken yet: nowhere to send
-                self._transport.sendto(data, self._protocol.peer)
-        else:
-            self._transport.sendto(data)
+        if self._peer is None:
+            return  # nobody has spoken yet: nowhere to send
+        try:
+            if self._reply_to_sender:
+                self._sock.sendto(data, self._peer)
+            else:
+                self._sock.send(data)  # (connected to the remote, its address resolved)
+        except (BlockingIOError, InterruptedError):
+            log.debug("udp: send buffer full, %d bytes dropped", len(data))
+        except OSError as exc:  # refused (nobody listens yet), unreachable: UDP is lossy
+            log.debug("udp: %s", exc)
 
     def close(self) -> None:
         super().close()
-        self._transport.close()
+        if self._sock.fileno() >= 0:
+            self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
 
 
 class SerialTransport(Transport):
@@ -517,12 +559,19 @@ async def open_transport(endpoint: Endpoint, *, connect_timeout_s: float = 5.0) 
                 lambda: _TcpProtocol(inbox), endpoint.host, endpoint.port)
         return TcpTransport(endpoint, transport, protocol)
     if endpoint.kind in ("udpin", "udpout"):
-        inbox = _Inbox()
         listen = endpoint.kind == "udpin"
-        addr = (endpoint.host, endpoint.port)
-        dtransport, dprotocol = await loop.create_datagram_endpoint(
-            lambda: _UdpProtocol(inbox, reply_to_sender=listen),
-            local_addr=addr if listen else None, remote_addr=None if listen else addr)
-        return UdpTransport(endpoint, dtransport, dprotocol)
+        family, _, _, _, addr = (await loop.getaddrinfo(
+            endpoint.host, endpoint.port, type=socket.SOCK_DGRAM))[0]
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            if listen:
+                sock.bind(addr)
+            else:
+                sock.connect(addr)  # its replies only, as asyncio's remote_addr did
+        except OSError:
+            sock.close()
+            raise
+        return UdpTransport(endpoint, sock, loop)
     fd = _open_serial_fd(endpoint.device, endpoint.baud)
     return SerialTransport(endpoint, fd, loop)
