@@ -1,7 +1,8 @@
 """When the live companion solves again: when the new samples carry new information. Pure.
 
-A solve of full reservoirs costs some 0.12 s of CPU (0.5 s on a Raspberry Pi); solving every
-few seconds whatever came made it the live loop's largest cost, and at sea, on a steady course,
+A solve of full reservoirs costs some 1.2 s of CPU on this machine (benchmarks/load.py; it
+was 0.12 s when this schedule was written, before the error model grew); solving every few
+seconds whatever came made it the live loop's largest cost, and at sea, on a steady course,
 nothing changes between two solves. :class:`SolveSchedule` says a solve is due when:
 
 - ``first``: no solve yet, and a compass has the samples a fit needs;
