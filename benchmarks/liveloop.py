@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT))
 
 import sitl  # noqa: E402
 from companion import service  # noqa: E402
-from companion.live import State  # noqa: E402
+from companion.live import FLUSH_PERIOD_S, State  # noqa: E402
 from sitl import evaluate  # noqa: E402
 from sitl.server import SimServer, parse_endpoint  # noqa: E402
 
@@ -68,6 +68,9 @@ def free_port() -> int:
 
 
 NVF_HZ = service.RunConfig.nvf_hz  # the heading output measured (--nvf-hz)
+# at sea, the window starts once the flushes have grown to their period (a quarter of the time
+# since the service started, at most FLUSH_PERIOD_S: Collector.flush_due)
+AT_SEA_WARMUP_S = 4.0 * FLUSH_PERIOD_S + 5.0
 
 
 class TimedService(service.Service):
@@ -435,8 +438,10 @@ def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100
         with tempfile.TemporaryDirectory() as d:
             if warm:
                 asyncio.run(warm_state(Path(d), rate))
-            r = asyncio.run(measure(rate, seconds, state_dir=Path(d) if warm else None))
-        results.append((f"{rate:.0f}, {'at sea 15 min' if warm else 'from nothing'}", r))
+            r = asyncio.run(measure(rate, seconds, warmup_s=AT_SEA_WARMUP_S if warm else 5.0,
+                                    state_dir=Path(d) if warm else None))
+        start = f"at sea (15 min kept, {AT_SEA_WARMUP_S:.0f} s in)" if warm else "from nothing"
+        results.append((f"{rate:.0f}, {start}", r))
     for rate in (50.0, 400.0) if udp else ():
         results.append((f"{rate:.0f}, from nothing, UDP (a datagram a message)",
                         asyncio.run(measure(rate, seconds, udp=True))))

@@ -60,6 +60,7 @@ class Sample:
     cpu_messages_s: float  # since the previous sample: parse + add + flush
     solves: int  # since the previous sample
     cpu_solves_s: float
+    messages: int  # since the previous sample
 
 
 def rss_mb() -> float:
@@ -78,7 +79,7 @@ def measure(hours: float, solve_every_s: float, scenario: str = "moderate_turn",
     end_s, every_s = hours * 3600.0, hours * 3600.0 / samples
     next_solve_s, next_sample_s = solve_every_s, every_s
     cpu_msg = cpu_solve = 0.0
-    solves = messages = headings = 0
+    solves = messages = headings = interval_messages = 0
     rows: list[Sample] = []
     solve_costs: list[float] = []
     if trace:
@@ -96,6 +97,7 @@ def measure(hours: float, solve_every_s: float, scenario: str = "moderate_turn",
                 next_heading_s += HEADING_PERIOD_S
                 headings += collector.heading(1) is not None
         messages += len(msgs)
+        interval_messages += len(msgs)
         cpu_msg += time.process_time() - t0
         why = (schedule.due(sim.elapsed_s, sim.elapsed_s, collector.reservoirs)
                if solve_every_s <= 0 else "period" if sim.elapsed_s >= next_solve_s else None)
@@ -111,19 +113,20 @@ def measure(hours: float, solve_every_s: float, scenario: str = "moderate_turn",
             cpu_solve += dt
             if job is not None:
                 solve_costs.append(dt)
+                schedule.cost(dt)  # (as the service tells it: the next refresh waits for it)
         if sim.elapsed_s >= next_sample_s - 1e-9:
             next_sample_s += every_s
             traced = tracemalloc.get_traced_memory()[0] / 2**20 if trace else float("nan")
             rows.append(Sample(sim.elapsed_s / 3600.0, rss_mb(), traced,
                                collector.buffered(),
                                sum(len(r) for r in collector.reservoirs.values()),
-                               cpu_msg, solves, cpu_solve))
+                               cpu_msg, solves, cpu_solve, interval_messages))
             r = rows[-1]
             print(f"{r.sim_h:.3g} simulated h: RSS {r.rss_mb:.0f} MB, {r.buffered} buffered, "
                   f"{r.cpu_messages_s:.1f} s CPU", file=sys.stderr, flush=True)  # progress
             total_cpu += cpu_msg + cpu_solve
             cpu_msg = cpu_solve = 0.0
-            solves = 0
+            solves = interval_messages = 0
     wall = time.perf_counter() - wall0
     if trace:
         tracemalloc.stop()
@@ -155,12 +158,15 @@ def table(rows: list[Sample], info: dict[str, Any], scenario: str) -> list[str]:
             "making the traffic included)."),
            "",
            ("| simulated h | RSS MB | traced MB | rows buffered | samples kept | "
-            "CPU s per simulated h (framing + take + flush) |"),
-           "|---:|---:|---:|---:|---:|---:|"]
+            "CPU s per simulated h (framing + take + flush) | solves | their CPU s | "
+            "CPU µs/message, solves included |"),
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r, cpu in zip(rows, cpu_h):
         traced = "–" if r.traced_mb != r.traced_mb else f"{r.traced_mb:.1f}"
+        per_message = 1e6 * (r.cpu_messages_s + r.cpu_solves_s) / max(r.messages, 1)
         out.append(f"| {r.sim_h:.3g} | {r.rss_mb:.0f} | {traced} | {r.buffered:,} | "
-                   f"{r.samples:,} | {cpu:.1f} |")
+                   f"{r.samples:,} | {cpu:.1f} | {r.solves} | {r.cpu_solves_s:.1f} | "
+                   f"{per_message:.1f} |")
     figures = [
         ("companion CPU per simulated hour for the messages, first / last interval",
          f"{cpu_h[0]:.1f} s / {cpu_h[-1]:.1f} s"),

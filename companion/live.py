@@ -261,7 +261,7 @@ class Collector:
             if stamp is not None:  # arrival on our clock, as a gyrocompass's
                 self._arrival.append(stamp - t)
         if not (index and self.state == State.PUSHING):  # parameters in flux: not collected
-            self._rows.add(msg)
+            self._rows.add_own(msg, mtype)
         if mtype == "ATTITUDE":
             self._attitude = (msg.roll, msg.pitch, msg.rollspeed, msg.pitchspeed, t)
         elif index:

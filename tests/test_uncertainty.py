@@ -41,6 +41,26 @@ def test_residual_correlation_time_is_read_from_the_residuals():
     assert uncertainty.residual_correlation_s(t, white) == 0.0
 
 
+def test_lag_products_are_the_sums_over_pairs_of_bins():
+    """The FFT's lag sums against the pairs counted one by one, over bins with pauses
+    shorter and longer than the reach."""
+    rng = np.random.default_rng(7)
+    reach = 60
+    for spacing in ([1, 1, 2, 5, 40, 900], [20, 50, 90]):  # dense (FFT), sparse (pairs)
+        idx = np.cumsum(rng.choice(spacing, 400))
+        values = rng.normal(0.0, 1.0, (len(idx), 3))
+        cross, pairs = uncertainty._lag_products(idx, values, reach)
+        want_cross, want_pairs = np.zeros(reach + 1), np.zeros(reach + 1)
+        for i in range(len(idx)):
+            for j in range(i, len(idx)):
+                lag = idx[j] - idx[i]
+                if lag <= reach:
+                    want_cross[lag] += values[i] @ values[j]
+                    want_pairs[lag] += 1
+        assert np.array_equal(pairs, want_pairs)
+        assert np.abs(cross - want_cross).max() < 1e-9 * np.abs(want_cross).max()
+
+
 def test_block_sums_give_the_double_sum_of_a_gauss_markov_process():
     """(U4) by bins of τ/8 and lag sums against the exact Σ_i Σ_k d_i d_kᵀ σ² e^(−|Δt|/τ)."""
     rng = np.random.default_rng(1)

@@ -134,6 +134,7 @@ MIN_BATCH_S = 2.0
 MIN_BATCHES = 10
 ACF_BIN_S = 0.25  # the residuals' autocorrelation is taken on bins of this width
 ACF_REACH_S = 120.0
+SPARSE_BINS = 32  # the residuals' bins laid out for the FFT at most this many per occupied one
 DEG = np.pi / 180.0
 
 # Honest defaults, from real ArduPilot SITL in waves (ATTITUDE against SIMSTATE): roll error
@@ -339,13 +340,7 @@ def residual_correlation_s(axis: Array, res: Array) -> float:
     mean = sums / counts[:, None]
     mean -= mean.mean(axis=0)
     reach = min(int(ACF_REACH_S / ACF_BIN_S), int(idx[-1] - idx[0]))
-    cross = np.zeros(reach + 1)
-    pairs = np.zeros(reach + 1)
-    cross[0], pairs[0] = float(np.sum(mean * mean)), float(len(idx))
-    for k, lag, mask in _pairs_by_lag(idx, reach):
-        cross += np.bincount(lag[mask], np.sum(mean[:-k][mask] * mean[k:][mask], axis=1),
-                             reach + 1)
-        pairs += np.bincount(lag[mask], minlength=reach + 1)
+    cross, pairs = _lag_products(idx, mean, reach)
     acf = cross / np.maximum(pairs, 1.0)
     if acf[0] <= 0.0:
         return 0.0
@@ -355,6 +350,35 @@ def residual_correlation_s(axis: Array, res: Array) -> float:
         return 0.0
     below = np.flatnonzero(acf[1:] < first / np.e)
     return float((below[0] + 1) * ACF_BIN_S) if len(below) else float(reach * ACF_BIN_S)
+
+
+def _lag_products(idx: Array, values: Array, reach: int) -> tuple[Array, Array]:
+    """For each lag ℓ of 0..``reach`` bins: Σ over the pairs of occupied bins ℓ apart of
+    ``values[i]·values[j]`` (summed over the columns), and the number of those pairs. Dense
+    bins (most runs) laid out in full, an empty bin zero, and correlated by FFT, a pause
+    longer than the reach shortened to it first (no pair spans it either way); sparse ones
+    (samples spread over days) pair by pair, a loop of as many steps as bins within reach."""
+    step = np.minimum(np.diff(idx), reach + 1)
+    at = np.r_[0, np.cumsum(step)]
+    size = int(at[-1]) + 1
+    if size > SPARSE_BINS * len(idx):
+        cross, pairs = np.zeros(reach + 1), np.zeros(reach + 1)
+        cross[0], pairs[0] = float(np.sum(values * values)), float(len(idx))
+        for k, lag, mask in _pairs_by_lag(idx, reach):
+            cross += np.bincount(lag[mask], np.sum(values[:-k][mask] * values[k:][mask], axis=1),
+                                 reach + 1)
+            pairs += np.bincount(lag[mask], minlength=reach + 1)
+        return cross, pairs
+    n = 1 << int(np.ceil(np.log2(size + reach + 1)))  # no wrap-around within the reach
+    dense = np.zeros((n, values.shape[1]))
+    dense[at] = values
+    occupied = np.zeros(n)
+    occupied[at] = 1.0
+    spectrum = np.fft.rfft(dense, axis=0)
+    cross = np.fft.irfft(np.sum(spectrum.real ** 2 + spectrum.imag ** 2, axis=1), n)
+    occ = np.fft.rfft(occupied)
+    pairs = np.rint(np.fft.irfft(occ.real ** 2 + occ.imag ** 2, n))
+    return cross[:reach + 1], pairs[:reach + 1]
 
 
 def white_level(axis: Array, res: Array) -> Array:

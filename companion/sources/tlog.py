@@ -172,9 +172,12 @@ class _Collector:
         }
 
     def add(self, msg: Message) -> None:
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != self.source:
-            return
-        mtype = msg.get_type()
+        if (msg.get_srcSystem(), msg.get_srcComponent()) == self.source:
+            self.add_own(msg, msg.get_type())
+
+    def add_own(self, msg: Message, mtype: str) -> None:
+        """:meth:`add` for a message already known to be of this source and of type ``mtype``
+        (the live collector's per-message path)."""
         self.counts[mtype] += 1
         handler = self.handlers.get(mtype)
         if handler is not None:
