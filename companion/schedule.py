@@ -1,6 +1,6 @@
 """When the live companion solves again: when the new samples carry new information. Pure.
 
-A solve of full reservoirs costs some 0.6 s of CPU on this machine (benchmarks/load.py; it
+A solve of full reservoirs costs some 0.5-0.6 s of CPU on this machine (benchmarks/load.py; it
 was 0.12 s when this schedule was written, before the error model grew); solving every few
 seconds whatever came made it the live loop's largest cost, and at sea, on a steady course,
 nothing changes between two solves. :class:`SolveSchedule` says a solve is due when:
@@ -18,11 +18,11 @@ last solve's CPU time over ``max_duty`` of the vehicle's time (solves take at mo
 of a core per second: 1 %, a solve of 1.5 s at most every 150 s). Once the reservoirs are
 full (``FULL`` of their capacity: at sea, new samples only replace kept ones), a refresh can
 also be made to wait until the samples added since the last solve have earned its CPU at
-``max_cost_per_sample_s`` each (10 µs: some 6 µs per message received with two compasses at
-50 Hz, a refresh of 0.6 s of CPU at most every 10 min at 50 Hz, every 75 s at 400 Hz): at sea,
-where new attitude cells are rare, that bounds the refreshes' CPU per message at any stream
-rate. While the reservoirs fill (the first minutes: every solve sees much more than the last) only
-``max_duty`` bounds the refreshes.
+``max_cost_per_sample_s`` each (10 µs: a refresh of 0.5-0.6 s of CPU at most every 9-10 min
+at 50 Hz with two compasses, some 6 µs per message received; at 400 Hz ``refresh_s`` is the
+longer wait): at sea, where new attitude cells are rare, that bounds the refreshes' CPU per
+message at any stream rate. While the reservoirs fill (the first minutes: every solve sees
+much more than the last) only ``max_duty`` bounds the refreshes.
 Times are arguments.
 """
 

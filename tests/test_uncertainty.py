@@ -42,8 +42,8 @@ def test_residual_correlation_time_is_read_from_the_residuals():
 
 
 def test_lag_products_are_the_sums_over_pairs_of_bins():
-    """The FFT's lag sums against the pairs counted one by one, over bins with pauses
-    shorter and longer than the reach."""
+    """The lag sums against the pairs counted one by one: dense bins with pauses shorter and
+    longer than the reach (by FFT), and sparse ones (pair by pair)."""
     rng = np.random.default_rng(7)
     reach = 60
     for spacing in ([1, 1, 2, 5, 40, 900], [20, 50, 90]):  # dense (FFT), sparse (pairs)
