@@ -94,7 +94,20 @@ class TimedService(service.Service):
                     self.offset_s = min(self.offset_s, msg._timestamp - boot_s)
             return index
 
+        take_block = self.collector.take_block
+
+        def timed_block(block):  # the same for a block of rows (RowBlock)
+            indices = take_block(block)
+            for index in indices:
+                self._arrival[index] = block.arrival_s
+            if 1 in indices:
+                at, rows = block.columns()["RAW_IMU"]
+                self.offset_s = min(self.offset_s,
+                                    block.arrival_s - float(rows["time_usec"][-1]) * 1e-6)
+            return indices
+
         self.collector.take = timed
+        self.collector.take_block = timed_block
         await super().consume()
 
     def publish(self, h, now=None) -> None:
@@ -250,8 +263,11 @@ def fixed_costs() -> dict[str, float]:
     """What the figures are made of, measured here and now (µs of CPU): a blocking wake-up of
     the event loop (a task sleeping 5 ms: the process sleeps and is woken, as for every chunk
     the link reads at 50 Hz); the per-message path warm (the link's framing and dispatch and
-    Collector.take on a stream of RAW_IMU, SCALED_IMU2 and ATTITUDE read 27 messages a chunk,
-    best of 5); a heading made and its five NAMED_VALUE_FLOAT packed (warm)."""
+    the collector taking them, as the service does, on a stream of RAW_IMU, SCALED_IMU2 and
+    ATTITUDE read 27 messages a chunk — a message each, as at 50 Hz — and 270 a chunk — as
+    RowBlocks, as at 400 Hz; best of 5); a heading made and its five NAMED_VALUE_FLOAT packed
+    (warm)."""
+    from companion.link.framing import RowBlock
     from companion.link.mavlink import MavlinkLink, mavlink
     from companion.live import Collector
     from companion.pipeline import Settings
@@ -263,34 +279,41 @@ def fixed_costs() -> dict[str, float]:
         return 1e6 * (time.process_time() - t0) / n
 
     mav = mavlink.MAVLink(None, 1, 1)
-    chunks = []
-    for k in range(400):
-        chunk = b""
-        for j in range(9):
-            t_s = 1000.0 + 0.002 * (9 * k + j)
-            chunk += mav.raw_imu_encode(int(t_s * 1e6), 0, 0, 1000, 0, 0, 0, 200, -100, 300,
-                                        0, 0).pack(mav)
-            chunk += mav.scaled_imu2_encode(int(t_s * 1e3), 0, 0, 1000, 0, 0, 0, 201, -101, 301,
-                                            0).pack(mav)
-            chunk += mav.attitude_encode(int(t_s * 1e3), 0.01, 0.02, 1.0, 0.0, 0.0, 0.0).pack(mav)
-        chunks.append(chunk)
-    n = 27 * len(chunks)
 
-    async def paths() -> tuple[float, float]:  # (the per-message path as live, unpaced)
+    def pack(msg) -> bytes:
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256  # (as MAVLink.send counts)
+        return frame
+
+    frames = []
+    for k in range(3600):
+        t_s = 1000.0 + 0.002 * k
+        frames += [pack(mav.raw_imu_encode(int(t_s * 1e6), 0, 0, 1000, 0, 0, 0, 200, -100, 300,
+                                           0, 0)),
+                   pack(mav.scaled_imu2_encode(int(t_s * 1e3), 0, 0, 1000, 0, 0, 0, 201, -101,
+                                               301, 0)),
+                   pack(mav.attitude_encode(int(t_s * 1e3), 0.01, 0.02, 1.0, 0.0, 0.0, 0.0))]
+
+    async def paths() -> tuple[float, float, float]:  # (the per-message path as live, unpaced)
         link = MavlinkLink("tcp:127.0.0.1:9")
         link._vehicle = (1, 1)
+        link.deliver_blocks(True)
         sub = link.messages
-        best = math.inf
-        for _ in range(5):
-            c = Collector(Settings())
-            c.auto_flush = False
-            link._last_seq.clear()
-            t0 = time.process_time()
-            for chunk in chunks:
-                link._feed(chunk)
-                while (msg := sub.get_nowait()) is not None:
-                    c.take(msg)
-            best = min(best, time.process_time() - t0)
+        per_message = []
+        for size in (27, 270):
+            chunks = [b"".join(frames[k:k + size]) for k in range(0, len(frames), size)]
+            best = math.inf
+            for _ in range(5):
+                c = Collector(Settings())
+                c.auto_flush = False
+                link._last_seq.clear()
+                t0 = time.process_time()
+                for chunk in chunks:
+                    link._feed(chunk)
+                    while (msg := sub.get_nowait()) is not None:
+                        c.take_block(msg) if type(msg) is RowBlock else c.take(msg)
+                best = min(best, time.process_time() - t0)
+            per_message.append(1e6 * best / len(frames))
         link._transport = object()  # no socket: the packing alone
         link._write = lambda data: None
         svc = service.Service(service.RunConfig(endpoint="tcp:127.0.0.1:9"), link)
@@ -300,18 +323,20 @@ def fixed_costs() -> dict[str, float]:
             svc.publish(c.heading(1))
             svc._last_nvf.clear()
         await asyncio.sleep(0)
-        return 1e6 * best / n, 1e6 * (time.process_time() - t0) / 1000
+        return *per_message, 1e6 * (time.process_time() - t0) / 1000
 
-    message_us, publish_us = asyncio.run(paths())
+    message_us, block_us, publish_us = asyncio.run(paths())
     return {"wakeup_us": asyncio.run(wakeups()), "message_us": message_us,
-            "publish_us": publish_us, "load": os.getloadavg()[0]}
+            "block_us": block_us, "publish_us": publish_us, "load": os.getloadavg()[0]}
 
 
 def fixed_rows() -> list[str]:
     f = fixed_costs()
     return [f"Made of (this machine, now, load average {f['load']:.1f} on {os.cpu_count()} "
             f"cores): a blocking wake-up of the event loop {f['wakeup_us']:.0f} µs of CPU; the "
-            f"per-message path warm (framing, dispatch, Collector.take) {f['message_us']:.1f} µs; "
+            f"per-message path warm (framing, dispatch, the collector) {f['message_us']:.1f} µs "
+            f"a message in reads of 27 (a message each), {f['block_us']:.1f} µs in reads of 270 "
+            "(RowBlocks); "
             f"a heading made and published (5 NAMED_VALUE_FLOAT packed) {f['publish_us']:.0f} µs."]
 
 

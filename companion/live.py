@@ -35,10 +35,13 @@ import numpy as np
 from companion import ardupilot, frames, geomag, quality
 from companion.estimation.lag import LagEstimate, estimate_lag, estimate_lag_vertical
 from companion.estimation.fit import FitError
+from companion.link.framing import RowBlock
 from companion.pipeline import (LAG_MIN_S, Calibration, Reference, Settings, calibrate_samples,
                                 choose_reference, gps_yaw_track, lag_of)
 from companion.samples import SampleReservoir, YawTrack, align
 from companion.sources import LogError, MagStream, ParamEvent
+from companion.sources._streams import BOOT_JUMP_S
+from companion.sources.fasttlog import DTYPES
 from companion.sources.tlog import MAG_MESSAGES, _Collector as MessageRows
 
 ALIGN_MARGIN_S = 0.5  # mag samples this close to the newest attitude wait for the next flush
@@ -51,6 +54,11 @@ OFFSET_ROWS = 512  # clock-offset rows kept (their median places the boot clock 
 MIN_SAMPLES = 200
 LAG_CHUNK_MIN = 100  # samples of a chunk for its own fit to measure the lag (no calibration yet)
 WANTED = {*MAG_MESSAGES, "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "SYSTEM_TIME"}
+# where take_block finds the latest attitude's and field's values in a row (DTYPES' order)
+_ATTITUDE_AT = [DTYPES["ATTITUDE"].names.index(f)
+                for f in ("roll", "pitch", "rollspeed", "pitchspeed")]
+_MAG_AT = {name: [DTYPES[name].names.index(f) for f in ("xmag", "ymag", "zmag")]
+           for name in MAG_MESSAGES}
 
 
 class State(str, enum.Enum):
@@ -266,14 +274,54 @@ class Collector:
             self._attitude = (msg.roll, msg.pitch, msg.rollspeed, msg.pitchspeed, t)
         elif index:
             self._latest[index] = (t, msg.xmag, msg.ymag, msg.zmag)
-        if t is not None and t - self._flushed_s >= FLUSH_PERIOD_S:
-            if self._flushed_s == -math.inf:
-                self._flushed_s = t  # the first flush waits a period of data
-            elif self.state == State.PUSHING:  # no field is taken: what waits stays bounded
-                _trim(self._rows, t - CONTEXT_S, -math.inf)
-            elif self.auto_flush or t - self._flushed_s >= MAX_BUFFER_S:
-                self.flush()  # (the service's flushes stalled, e.g. by a long solve: bounded)
+        if t is not None:
+            self._flush_when_due(t, t)
         return index
+
+    def take_block(self, block: RowBlock) -> list[int]:
+        """:meth:`take` of every row of a block of RAW_IMU, SCALED_IMUn and ATTITUDE rows (the
+        live link's :class:`~companion.link.framing.RowBlock`) at once, with numpy; return the
+        compass numbers with a sample in it. A block that is not all of this vehicle's rows of
+        compasses in use, steps back in time (the vehicle rebooted) or comes while pushing goes
+        row by row through :meth:`take`."""
+        columns = block.columns()
+        t = np.empty(len(block))
+        for name, (at, rows) in columns.items():
+            t[at] = rows["time_usec"] * 1e-6 if name == "RAW_IMU" else \
+                rows["time_boot_ms"] * 1e-3
+        last = self._rows.clock.t_s  # (take's and the rows' reboot tests, on the whole block)
+        if block.source != self.source or self.state == State.PUSHING \
+                or any(MAG_MESSAGES.get(name, 0) in self.unusable for name in columns) \
+                or (len(t) > 1 and float(np.min(np.diff(t))) < -1.0) or t[0] < self._boot_t - 1.0 \
+                or (math.isfinite(last) and t[0] < last - BOOT_JUMP_S):
+            return sorted({i for m in block.messages() if (i := self.take(m))})
+        self._boot_t = float(t[-1])
+        if self._first_s == -math.inf:
+            self._first_s = float(t[0])
+        self._arrival.extend((block.arrival_s - t[-self._arrival.maxlen:]).tolist())
+        self._rows.add_rows(t, block.arrival_s, columns)
+        indices = []
+        for name, (at, rows) in columns.items():
+            r, t_s = rows[-1].item(), float(t[at[-1]])
+            if name == "ATTITUDE":
+                self._attitude = (*(r[k] for k in _ATTITUDE_AT), t_s)
+            else:
+                index = MAG_MESSAGES[name]
+                self._latest[index] = (t_s, *(r[k] for k in _MAG_AT[name]))
+                indices.append(index)
+        self._flush_when_due(float(t[0]), float(t[-1]))
+        return sorted(indices)
+
+    def _flush_when_due(self, first_s: float, t_s: float) -> None:
+        """After messages timed from ``first_s`` to ``t_s``: the flush of every
+        ``FLUSH_PERIOD_S``, or what stands for it."""
+        if t_s - self._flushed_s >= FLUSH_PERIOD_S:
+            if self._flushed_s == -math.inf:
+                self._flushed_s = first_s  # the first flush waits a period of data
+            elif self.state == State.PUSHING:  # no field is taken: what waits stays bounded
+                _trim(self._rows, t_s - CONTEXT_S, -math.inf)
+            elif self.auto_flush or t_s - self._flushed_s >= MAX_BUFFER_S:
+                self.flush()  # (the service's flushes stalled, e.g. by a long solve: bounded)
 
     def flush(self) -> int:
         """Align what is buffered into the reservoirs, here and now; return the number of

@@ -28,6 +28,7 @@ import numpy as np
 from companion import ardupilot, quality
 from companion.ardupilot import ParamError
 from companion.estimation.fit import FitError
+from companion.link.framing import RowBlock
 from companion.link.mavlink import MavlinkLink
 from companion.link.params import ParamClient
 from companion.link.statustext import send_statustext
@@ -278,7 +279,8 @@ class Service:
         output period since it arrived (the backlog of the start, while the parameters were
         read) is collected but makes no heading: a stale heading is worse than none.
         The link is read once an output period (:meth:`MavlinkLink.pace`): the process is
-        woken for the outputs, not for every chunk the vehicle sends."""
+        woken for the outputs, not for every chunk the vehicle sends; a read's magnetometer and
+        attitude rows come as blocks the collector takes at once (:meth:`Collector.take_block`)."""
         c = self.collector
         assert c is not None
         period_s, last = self.heading_period_s(), self._last_heading
@@ -287,9 +289,15 @@ class Service:
         due_s = ON_TIME * period_s
         self.link.pace(period_s)
         self.link.decode_only(WANTED)  # (the link decodes what it reads itself, and replies)
+        self.link.deliver_blocks(True)  # the mag and attitude rows of a read at once
+        take_block = c.take_block
         try:
             while True:
                 for msg in await messages.batch():
+                    if type(msg) is RowBlock:
+                        for index in take_block(msg):
+                            latest[index] = msg.arrival_s
+                        continue
                     if not hasattr(msg, "_timestamp"):
                         msg._timestamp = time.time()  # arrival time, as a tlog records it
                     index = take(msg)
@@ -308,6 +316,7 @@ class Service:
         finally:
             self.link.pace(0.0)
             self.link.decode_only(None)
+            self.link.deliver_blocks(False)
 
     def publish(self, h: Heading, now: float | None = None) -> None:
         self._headings[h.index] = h

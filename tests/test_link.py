@@ -571,6 +571,71 @@ def test_decode_only_counts_every_frame_and_delivers_what_is_read() -> None:
     assert link.stats.packets_lost == 0 and link.stats.crc_errors == 0
 
 
+def test_blocks_of_rows_for_big_reads_and_their_messages_as_pymavlink_decodes_them() -> None:
+    """MavlinkLink.deliver_blocks: a read of BLOCK_MIN_BYTES or more gives its RAW_IMU,
+    SCALED_IMU2 and ATTITUDE frames as RowBlocks (split where another message is decoded),
+    a shorter one a message each, none while another inbox reads those types; turned off, the
+    blocks still waiting become their messages, field for field as pymavlink decodes them."""
+    from companion.link.framing import BLOCK_MIN_BYTES, RowBlock
+
+    mav = mavlink.MAVLink(None, 1, 1)
+    link = MavlinkLink("tcp:127.0.0.1:9")
+
+    def pack(msg: Any) -> bytes:
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256  # (as MAVLink.send counts)
+        return frame
+
+    def frames(k: int) -> list[bytes]:
+        out = []
+        for j in range(k, k + 20):
+            out += [pack(mav.raw_imu_encode(j * 20000, 0, 0, 1000, 0, 0, 0, 200 + j, -100,
+                                            300 - j, 0, 0)),
+                    pack(mav.attitude_encode(j * 20, 0.01 * j, -0.02, 1.5, 0.1, 0.2, 0.3)),
+                    pack(mav.scaled_imu2_encode(j * 20, 0, 0, 1000, 0, 0, 0, j, 2 * j, 3 * j, 0))]
+            if j == k + 9:
+                out.append(pack(mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
+                                                     mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                                                     0)))
+        return out
+
+    def items() -> list[Any]:
+        out = list(link.messages._items)
+        link.messages._items.clear()
+        return out
+
+    link.decode_only(["RAW_IMU", "SCALED_IMU2", "ATTITUDE"])
+    link.deliver_blocks(True)
+    big = frames(0)
+    assert len(b"".join(big)) >= BLOCK_MIN_BYTES > len(b"".join(big[:20]))
+    link._feed(b"".join(big))
+    got = items()
+    assert [type(x).__name__ if type(x) is RowBlock else x.get_type() for x in got] == \
+        ["RowBlock", "HEARTBEAT", "RowBlock"]
+    assert [len(got[0]), len(got[2])] == [30, 30]
+    link._feed(b"".join(big[:20]))  # a short read (again: late, not counted lost): a message each
+    assert [x.get_type() for x in items()][:3] == ["RAW_IMU", "ATTITUDE", "SCALED_IMU2"]
+    with link.subscribe("ATTITUDE") as inbox:  # another reader of those types: messages
+        link._feed(b"".join(frames(20)))
+        assert not any(type(x) is RowBlock for x in items()) and len(inbox) == 20
+    more = frames(40)
+    link._feed(b"".join(more))
+    assert sum(type(x) is RowBlock for x in link.messages._items) == 2
+    link.deliver_blocks(False)
+    got = items()
+    assert not any(type(x) is RowBlock for x in got) and len(got) == len(more)
+    more.remove(next(f for f in more if frame_msgid(f) == mavlink.MAVLINK_MSG_ID_HEARTBEAT))
+    got = [x for x in got if x.get_type() != "HEARTBEAT"]
+    parser = mavlink.MAVLink(None)
+    for msg, frame in zip(got, more):
+        want = parser.decode(bytearray(frame))
+        assert msg.get_type() == want.get_type() and msg.get_msgbuf() == frame
+        assert msg.to_dict() == want.to_dict()
+        assert (msg.get_seq(), msg.get_srcSystem(), msg.get_srcComponent()) == \
+            (want.get_seq(), 1, 1)
+    assert link.stats.packets_lost == 0 and link.messages_by_type["RAW_IMU"] == 20 + 7 + 20 + 20
+
+
 def test_connect_refused_is_one_line_link_error() -> None:
     port = free_port(socket.SOCK_STREAM)
 

@@ -217,3 +217,120 @@ def test_the_heading_output_has_no_gap_across_solves(tmp_path):
     assert len(gaps) > 10 and gaps.max() <= 2 * period_s, (gaps.max(), len(gaps))
     stale = np.array([v[1] for v in values if v[0] > solves[0] - 1.0])
     assert stale.max() <= 2 * period_s, stale.max()
+
+
+def vehicle_stream(seconds: float = 24.0, rate_hz: float = 50.0) -> list[bytes]:
+    """Reads (bytes) of a vehicle's mag, attitude, position and clock messages, as the link
+    gets them: the vehicle (1/1) reboots 14 s in (its clock back to 0.5 s) within a read,
+    another vehicle's RAW_IMU (2/1, the first 5 s) and our own echoed ATTITUDE (the link's
+    255/190) come in between, every 50th frame is lost on the way and a few come late."""
+    from companion.link.mavlink import mavlink
+
+    packers = {src: mavlink.MAVLink(None, *src) for src in ((1, 1), (2, 1), (255, 190))}
+    frames, k = [], 0
+    for step in range(int(seconds * rate_hz)):
+        t = step / rate_hz
+        boot_s = t if t < 14.0 else 0.5 + (t - 14.0)
+        ms, us = int(boot_s * 1e3), int(boot_s * 1e6)
+        v = packers[(1, 1)]
+        msgs = [(v, v.raw_imu_encode(us, 0, 0, 1000, 0, 0, 0, 200 + step % 7, -100, 300, 0, 0)),
+                (v, v.scaled_imu2_encode(ms, 0, 0, 1000, 0, 0, 0, 201, -101 - step % 5, 301,
+                                         0)),
+                (v, v.attitude_encode(ms, 0.01 * (step % 9), 0.02, 1.0 + 0.001 * step, 0.1,
+                                      0.2, 0.3))]
+        if step % 10 == 0:
+            msgs += [(v, v.gps_raw_int_encode(us, 3, 600000000, 300000000, 1000, 100, 100,
+                                              250, 9000, 12)),
+                     (v, v.global_position_int_encode(ms, 600000000, 300000000, 1000, 500,
+                                                      100, 20, 0, 9000))]
+        if step % 50 == 0:
+            msgs.append((v, v.system_time_encode(1_700_000_000_000_000 + us, ms)))
+        if step % 37 == 0 and t < 5.0:
+            o = packers[(2, 1)]
+            msgs.append((o, o.raw_imu_encode(us, 0, 0, 1000, 0, 0, 0, 1, 2, 3, 0, 0)))
+        if step % 41 == 0:
+            o = packers[(255, 190)]
+            msgs.append((o, o.attitude_encode(ms, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0)))
+        for mav, msg in msgs:
+            k += 1
+            frame = msg.pack(mav)
+            mav.seq = (mav.seq + 1) % 256  # (as MAVLink.send counts)
+            if k % 50:
+                frames.append(frame)
+    for k in (2000, 2600, 3200, 3800):  # packets late
+        frames[k], frames[k + 3] = frames[k + 3], frames[k]
+    reads, at = [], 0
+    while at < len(frames):  # reads of 40 to 200 frames: blocks and messages both
+        n = 40 + (at * 7) % 160
+        reads.append(b"".join(frames[at:at + n]))
+        at += n
+    return reads
+
+
+def test_blocks_of_rows_leave_the_collector_as_a_message_each_does(monkeypatch):
+    """The live link's RowBlocks (a read of BLOCK_MIN_BYTES or more: its RAW_IMU, SCALED_IMU2
+    and ATTITUDE rows taken at once, with numpy) leave the collector and the link's counts
+    exactly as the same bytes taken a message each: rows, clocks, the latest field and
+    attitude, arrival offsets, messages counted and lost, the reboot seen — over a stream
+    with a reboot within a read, another vehicle, our own echo, lost and late frames, an
+    unusable compass and a push (rows of a compass not taken meanwhile)."""
+    import asyncio
+
+    from companion.link.framing import RowBlock
+    from companion.link.mavlink import MavlinkLink
+    from companion.live import State
+
+    reads = vehicle_stream()
+    now = [0.0]  # the arrival of each read, the same in both runs
+    monkeypatch.setattr(time, "time", lambda: now[0])
+
+    def run(blocks: bool):
+        link = MavlinkLink("tcp:127.0.0.1:9")
+        link._vehicle = (1, 1)
+        restores: list[str] = []
+        link._schedule_restore = restores.append
+        link.decode_only(["RAW_IMU", "SCALED_IMU2", "ATTITUDE", "GPS_RAW_INT",
+                          "GLOBAL_POSITION_INT", "SYSTEM_TIME"])
+        link.deliver_blocks(blocks)
+        c = Collector(Settings(), source=(1, 1))
+        c.auto_flush = False
+        taken, kinds = [], {RowBlock: 0, "message": 0}
+        for k, read in enumerate(reads):
+            part = k / len(reads)
+            c.state = State.PUSHING if 0.4 <= part < 0.45 else State.COLLECTING
+            c.unusable = {2: ("COMPASS_OFS2_X",)} if 0.8 <= part < 0.85 \
+                else {3: ("COMPASS_OFS3_X",)}
+            now[0] = 1.8e9 + 0.2 * k
+            link._feed(read)
+            for item in list(link.messages._items):
+                if type(item) is RowBlock:
+                    kinds[RowBlock] += 1
+                    for index in c.take_block(item):
+                        taken.append((k, index))
+                else:
+                    kinds["message"] += 1
+                    if index := c.take(item):
+                        taken.append((k, index))
+            link.messages._items.clear()
+        r = c._rows
+        state = (r.mag, r.attitude, r.gps, r.global_position, r.system_time, r.record_time,
+                 dict(r.counts), (r.clock.boot, r.clock.t_s), c._latest, c._attitude,
+                 list(c._arrival), c._boot_t, c._first_s, c._flushed_s, c._epoch,
+                 sorted(set(taken)), dict(link._by_type), link._counts["packets_lost"],
+                 restores)
+        return state, kinds
+
+    async def both():
+        return run(False), run(True)
+
+    (one_by_one, kinds_one), (blocked, kinds_blocked) = asyncio.run(both())
+    assert kinds_one[RowBlock] == 0 and kinds_blocked[RowBlock] > 20
+    names = ["mag", "attitude", "gps", "global_position", "system_time", "record_time",
+             "counts", "clock", "latest", "attitude now", "arrival", "boot_t", "first_s",
+             "flushed_s", "epoch", "taken", "by_type", "packets_lost", "restores"]
+    for name, a, b in zip(names, one_by_one, blocked):
+        assert a == b, name
+    mag, attitude = one_by_one[0], one_by_one[1]  # (the rows since the reboot)
+    assert len(attitude) > 400 and len(mag["RAW_IMU"]) > 400 and not mag["SCALED_IMU3"]
+    assert one_by_one[-1] == ["rebooted"] and one_by_one[-2] > 0
+    assert one_by_one[16]["RAW_IMU"] > 2 * len(mag["RAW_IMU"])  # before it, another vehicle's

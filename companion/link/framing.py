@@ -19,6 +19,10 @@ Frame layouts (the 8-byte tlog stamp aside, as :mod:`companion.sources.fasttlog`
 MAVLink 1 ``FE len seq sys comp msgid payload crc[2]``; MAVLink 2 ``FD len incompat compat seq
 sys comp msgid[3] payload crc[2] [signature 13]``, its payload cut of trailing zeros on the
 wire (zero-padded back to the message's length here).
+
+With :attr:`Framer.blocked` set (the live service's inbox, :meth:`MavlinkLink.deliver_blocks`),
+a read of at least ``BLOCK_MIN_BYTES`` hands its RAW_IMU, SCALED_IMUn and ATTITUDE frames over
+as :class:`RowBlock` items instead, undecoded: the collector takes a block's rows at once.
 """
 
 from __future__ import annotations
@@ -28,7 +32,9 @@ import struct
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from companion.sources.fasttlog import (CRC_EXTRA, HEADER_V1, HEADER_V2, IFLAG_SIGNED,
+import numpy as np
+
+from companion.sources.fasttlog import (CRC_EXTRA, DTYPES, HEADER_V1, HEADER_V2, IFLAG_SIGNED,
                                         MARKER_V1, MARKER_V2, SIGNATURE_LEN, mavlink)
 
 try:  # pymavlink's own fast CRC (its dependency); the pure-Python one otherwise
@@ -91,6 +97,74 @@ for _name in FAST:
     _DECODERS[int(_cls._id)] = (_cls, _unpacker)
 
 
+BLOCKED = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE")  # what may come as RowBlocks
+BLOCK_MIN_BYTES = 2048  # a shorter read (some 50 frames) is decoded a message each: numpy's
+# cost per block (some 100 µs on this machine) outweighs what it saves below that
+BLOCKED_NAMES = {int(_message_class(n)[0]._id): n for n in BLOCKED}  # by message id
+_BLOCKED_DTYPES = {mid: DTYPES[n] for mid, n in BLOCKED_NAMES.items()}
+_BLOCKED_SIZES = {mid: dtype.itemsize for mid, dtype in _BLOCKED_DTYPES.items()}
+BLOCKED_IDS = frozenset(BLOCKED_NAMES)
+
+
+def frame_header(frame: bytes) -> tuple[int, int, int]:
+    """Sequence number, system and component of a frame."""
+    h = 4 if frame[0] == MARKER_V2 else 2
+    return frame[h], frame[h + 1], frame[h + 2]
+
+
+class RowBlock:
+    """Frames of :data:`BLOCKED` types that came one after another in a read (no other frame
+    decoded between them), kept as their payloads (zero-padded to the message's length),
+    frames and sequence numbers, in order, for a consumer that takes them with numpy
+    (:attr:`Framer.blocked`): a Python object and a score of calls per message were most of
+    the live loop's CPU at 400 Hz. ``arrival_s`` is set by the link."""
+
+    __slots__ = ("order", "payloads", "frames", "seqs", "source", "arrival_s", "_columns")
+
+    def __init__(self) -> None:
+        self.order: list[int] = []  # message id of each row
+        self.payloads: dict[int, list[bytes]] = {}  # by message id, in order
+        self.frames: list[bytes] = []  # each row's whole frame
+        self.seqs: list[int] = []  # each row's sequence number (counted by the link in order)
+        self.source: tuple[int, int] | None = None  # every row's system and component, if one
+        self.arrival_s = float("nan")
+        self._columns: dict[str, tuple[Any, Any]] | None = None
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    def columns(self) -> dict[str, tuple[Any, Any]]:
+        """By message name: (the rows' places in the block (k,), their fields as a numpy
+        structured array (k,)); made once."""
+        if self._columns is None:
+            order = np.array(self.order) if len(self.payloads) > 1 else None
+            self._columns = {
+                BLOCKED_NAMES[mid]: (np.arange(len(rows)) if order is None else
+                                      np.flatnonzero(order == mid),
+                                      np.frombuffer(b"".join(rows), _BLOCKED_DTYPES[mid]))
+                for mid, rows in self.payloads.items()}
+        return self._columns
+
+    def sources(self) -> Any:
+        """(n, 2): each row's system and component."""
+        return np.array([frame_header(f)[1:] for f in self.frames], np.int64).reshape(-1, 2)
+
+    def messages(self) -> list[Any]:
+        """The rows as the messages the framer would have decoded (in order), for a consumer
+        that takes them one by one."""
+        out, at = [], {mid: 0 for mid in self.payloads}
+        for mid, frame in zip(self.order, self.frames):
+            cls, unpacker = _DECODERS[mid]
+            payload = self.payloads[mid][at[mid]]
+            at[mid] += 1
+            msg = cls._make(unpacker.unpack(payload))
+            msg._header = frame_header(frame)
+            msg._msgbuf = frame
+            msg._timestamp = self.arrival_s
+            out.append(msg)
+        return out
+
+
 class Framer:
     """Bytes in, messages out (see the module doc). ``slow`` parses one whole frame the way
     pymavlink does (the link's parser); ``check_signature(frame, system, component)`` verifies
@@ -111,12 +185,20 @@ class Framer:
         # FAST is only CRC-checked and handed to ``skipped(msgid, seq, system, component)``
         self.decoded: set[int] | None = None
         self._skipped = skipped
+        # the ids of BLOCKED cut into RowBlocks, not decoded (None: none), in a read of at
+        # least BLOCK_MIN_BYTES: an unsigned frame of one not from ``own`` (system, component:
+        # ours, echoed by a router) goes in the RowBlock at the end of what feed returns, or in
+        # a new one there; neither counted nor decoded here
+        self.blocked: frozenset[int] | None = None
+        self.own: tuple[int, int] | None = None
 
     def feed(self, data: bytes) -> list[Any]:
         buf = self._buf + data if self._buf else bytes(data)
         out: list[Any] = []
         n, i = len(buf), 0
         find, crc_extra, decoders = buf.find, _CRC_EXTRA, _DECODERS
+        blocked = self.blocked if len(buf) >= BLOCK_MIN_BYTES else None
+        own = self.own
         while i < n:
             b = buf[i]
             if b != MARKER_V2 and b != MARKER_V1:
@@ -155,6 +237,28 @@ class Framer:
             if crc16(buf[i + 1:body_end] + bytes((extra,))) != crc:
                 self._counts["crc_errors"] += 1
                 i += 1  # resynchronise on the next marker, as pymavlink does
+                continue
+            if blocked is not None and msgid in blocked and not flags & IFLAG_SIGNED:
+                h = i + 4 if v2 else i + 2
+                src = (buf[h + 1], buf[h + 2])
+                if src != own:  # (our own, echoed by a router: dropped, as the link does)
+                    block = out[-1] if out and type(out[-1]) is RowBlock else None
+                    if block is None:
+                        block = RowBlock()
+                        block.source = src
+                        out.append(block)
+                    elif block.source != src:
+                        block.source = None
+                    block.order.append(msgid)
+                    payloads = block.payloads.get(msgid)
+                    if payloads is None:
+                        payloads = block.payloads[msgid] = []
+                    size = _BLOCKED_SIZES[msgid]
+                    payloads.append(buf[i + header:body_end].ljust(size, b"\0") if length <= size
+                                    else buf[i + header:i + header + size])
+                    block.frames.append(buf[i:end])
+                    block.seqs.append(buf[h])
+                i = end
                 continue
             decoder = decoders.get(msgid)
             if decoder is None and decoded is not None and msgid not in decoded \

@@ -40,7 +40,9 @@ once a chunk.
 Every decoded message goes to :attr:`MavlinkLink.messages` (bounded; when the consumer falls
 behind, the oldest are dropped and counted) and to any :meth:`MavlinkLink.subscribe` inbox whose
 types match — the parameter client and :meth:`MavlinkLink.command_long` listen that way without
-taking messages from the application.
+taking messages from the application. A consumer that takes rows at once asks for
+:meth:`MavlinkLink.deliver_blocks`: the magnetometer and attitude frames of a big read then
+come to :attr:`MavlinkLink.messages` as one :class:`~companion.link.framing.RowBlock`.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self, TypeAlias
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # MAVLink 2 whatever MAVLINK20 says
 
 from companion.link.endpoint import (
@@ -67,7 +70,8 @@ from companion.link.endpoint import (
     parse_endpoint,
 )
 from companion.link.errors import LinkError, LinkTimeout
-from companion.link.framing import NAMED_VALUE_FLOAT, Framer, frame_v2
+from companion.link.framing import (BLOCKED, BLOCKED_IDS, BLOCKED_NAMES, NAMED_VALUE_FLOAT,
+                                    Framer, RowBlock, frame_v2, frame_header)
 from companion.link.signing import SigningParser, frame_is_signed, new_signing, raise_timestamp
 
 __all__ = ["AUTOPILOT_COMPONENT", "STREAM_OF_MESSAGE", "LinkEvent", "LinkStats", "MavlinkLink",
@@ -127,6 +131,7 @@ ABSENT_S = 3.0  # how long a stream never heard is waited for once the others ar
 MAX_PACE_S = 0.2
 YIELD_EVERY = 32  # ``async for`` over a Subscription gives the loop back this often
 _CLOCK_MESSAGES = frozenset(("SYSTEM_TIME", "ATTITUDE"))
+BLOCKED_SET = frozenset(BLOCKED)
 
 
 def message_id(message: int | str) -> int:
@@ -246,6 +251,13 @@ class Subscription:
         self._items.append(msg)
         self._ready.set()
 
+    def offer_block(self, block: RowBlock) -> None:
+        """A block of rows (:meth:`MavlinkLink.deliver_blocks`): one item."""
+        if len(self._items) == self._items.maxlen:
+            self.dropped += 1
+        self._items.append(block)
+        self._ready.set()
+
     def close(self) -> None:
         self._closed = True
         self._ready.set()
@@ -340,6 +352,7 @@ class MavlinkLink:
         self._messages = Subscription(None, queue_size)
         self._subscriptions: set[Subscription] = {self._messages}
         self._decode_only: frozenset[str] | None = None  # (decode_only)
+        self._blocks = False  # (deliver_blocks)
         self._parser = self._new_parser()
         self._transport: Transport | None = None
         self._task_group: asyncio.TaskGroup | None = None
@@ -413,7 +426,8 @@ class MavlinkLink:
 
     @property
     def messages(self) -> Subscription:
-        """Every decoded message: ``async for msg in link.messages``."""
+        """Every decoded message (and the RowBlocks of :meth:`deliver_blocks`):
+        ``async for msg in link.messages``."""
         return self._messages
 
     @property
@@ -891,6 +905,12 @@ class MavlinkLink:
             return
         arrival_s = time.time()  # as a tlog records it: the heading output and the clock use it
         for msg in msgs or ():
+            if type(msg) is RowBlock:
+                self._count_rows(msg)
+                msg.arrival_s = arrival_s
+                self._block_clock(msg)
+                self._messages.offer_block(msg)
+                continue
             msg._timestamp = arrival_s
             try:
                 self._dispatch(msg)
@@ -926,6 +946,48 @@ class MavlinkLink:
         for sub in self._subscriptions:
             sub.offer(msg)
 
+    def _block_clock(self, block: RowBlock) -> None:
+        """The vehicle's clock from a block's ATTITUDE rows, as :meth:`_dispatch` reads it from
+        each ATTITUDE message."""
+        got = block.columns().get("ATTITUDE")
+        if got is None or self._vehicle is None:
+            return
+        at, rows = got
+        t = rows["time_boot_ms"] * 1e-3
+        if block.source != self._vehicle:
+            src = block.sources()[at]
+            t = t[(src[:, 0] == self._vehicle[0]) & (src[:, 1] == self._vehicle[1])]
+            if not len(t):
+                return
+        last = self._vehicle_boot_s
+        if (last is not None and t[0] < last - REBOOT_STEP_S) \
+                or (len(t) > 1 and float(np.min(np.diff(t))) < -REBOOT_STEP_S):
+            self._schedule_restore("rebooted")  # its streams are back at their defaults
+        self._vehicle_boot_s = float(t[-1])
+
+    def _count_rows(self, block: RowBlock) -> None:
+        """:meth:`_count` of every row of a block, in order; one source's at once."""
+        src = block.source
+        if src is None:  # several senders: one by one
+            for msgid, frame in zip(block.order, block.frames):
+                seq, system, component = frame_header(frame)
+                self._count(BLOCKED_NAMES[msgid], seq, (system, component))
+            return
+        seqs = np.array(block.seqs)
+        last = self._last_seq.get(src)
+        before = np.empty_like(seqs)
+        before[0] = seqs[0] - 1 if last is None else last
+        before[1:] = seqs[:-1]
+        gaps = (seqs - before - 1) % 256
+        if not np.all(gaps < 128):  # a packet came late: the rule of _count, one by one
+            for msgid, seq in zip(block.order, block.seqs):
+                self._count(BLOCKED_NAMES[msgid], seq, src)
+            return
+        for msgid, rows in block.payloads.items():
+            self._by_type[BLOCKED_NAMES[msgid]] += len(rows)
+        self._counts["packets_lost"] += int(gaps.sum())
+        self._last_seq[src] = int(seqs[-1])
+
     def _count(self, mtype: str, seq: int, src: tuple[int, int]) -> bool:
         """A message counted (by type, and the packets lost before it); False: our own."""
         if src == (self.source_system, self.source_component):
@@ -942,6 +1004,21 @@ class MavlinkLink:
         """A frame of a type nobody reads (:meth:`decode_only`): counted, not decoded."""
         self._count(message_name(msgid), seq, (system, component))
 
+    def deliver_blocks(self, on: bool) -> None:
+        """The :attr:`messages` inbox's consumer takes the RAW_IMU, SCALED_IMU2/3 and ATTITUDE
+        rows of each read as :class:`~companion.link.framing.RowBlock` items (``on``), not as a
+        message each — while the link is unsigned and no other inbox reads those types; off,
+        the blocks still waiting are turned into their messages."""
+        self._blocks = on
+        if not on:
+            items = self._messages._items
+            if any(type(m) is RowBlock for m in items):
+                kept = [x for m in items
+                        for x in (m.messages() if type(m) is RowBlock else (m,))]
+                items.clear()
+                items.extend(kept)
+        self._apply_decoding()
+
     def decode_only(self, types: Iterable[str] | None) -> None:
         """Decode only messages of ``types`` (None: every one), those the link reads itself
         (HEARTBEAT, the clock) and those of the :meth:`subscribe` inboxes open: the frames of
@@ -953,6 +1030,10 @@ class MavlinkLink:
         self._apply_decoding()
 
     def _apply_decoding(self) -> None:
+        self._framer.own = (self.source_system, self.source_component)
+        others = [sub.types for sub in self._subscriptions if sub is not self._messages]
+        self._framer.blocked = BLOCKED_IDS if self._blocks and self._signing is None and all(
+            t is not None and not t & BLOCKED_SET for t in others) else None
         wanted = self._decode_only
         if wanted is None or self._signing is not None or any(
                 sub.types is None for sub in self._subscriptions if sub is not self._messages):

@@ -60,6 +60,7 @@ MESSAGES = [*MAG_MESSAGES, "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "SY
             "PARAM_VALUE", "HEARTBEAT", "HOME_POSITION", "GPS_GLOBAL_ORIGIN", "AHRS2", "AHRS3"]
 
 MAV_AUTOPILOT_INVALID = 8
+ATTITUDE_FIELDS = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")  # rows' order
 MAV_COMP_ID_AUTOPILOT1 = 1
 UINT16_MAX = 65535
 US32_WRAP_S = 2**32 * 1e-6  # period of a 32-bit microsecond counter
@@ -186,6 +187,21 @@ class _Collector:
             lat, lon = POSITION_FIELDS[mtype]
             self.positions.setdefault(mtype, []).append((getattr(msg, lat) * 1e-7,
                                                          getattr(msg, lon) * 1e-7))
+
+    def add_rows(self, t_s: Array, arrival_s: float,
+                 columns: Mapping[str, tuple[Array, Array]]) -> None:
+        """:meth:`add_own` of a run of RAW_IMU, SCALED_IMUn and ATTITUDE rows at once (the live
+        link's :class:`~companion.link.framing.RowBlock`): ``t_s`` (n,) their boot times in
+        order, none a step back from the last (the caller goes row by row then: a reboot, a
+        wrapped clock), ``columns`` by name: the rows' places among the n and their fields."""
+        boot, n = self.clock.boot, len(t_s)
+        self.clock.t_s = float(t_s[-1])
+        self.record_time.extend(zip([boot] * n, (arrival_s - t_s).tolist()))
+        for name, (at, rows) in columns.items():
+            self.counts[name] += len(at)
+            fields = ATTITUDE_FIELDS if name == "ATTITUDE" else ("xmag", "ymag", "zmag")
+            added = zip(t_s[at].tolist(), [boot] * len(at), *(rows[f].tolist() for f in fields))
+            (self.attitude if name == "ATTITUDE" else self.mag[name]).extend(added)
 
     def _tick(self, msg: Message, t_s: float) -> int:
         boot = self.clock.tick(t_s)
