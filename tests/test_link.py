@@ -539,16 +539,22 @@ def test_paced_udp_reads_every_datagram_waiting_once_a_period() -> None:
 
 
 def test_decode_only_counts_every_frame_and_delivers_what_is_read() -> None:
-    """MavlinkLink.decode_only: frames of other types are counted (by type, packets lost)
-    but not delivered; HEARTBEAT always is, and so is what an open subscription waits for."""
+    """MavlinkLink.decode_only: frames of other types are counted (by type, packets lost, in
+    their order among the others) but not delivered; HEARTBEAT always is, and so is what an
+    open subscription waits for."""
     mav = mavlink.MAVLink(None, 1, 1)
     link = MavlinkLink("tcp:127.0.0.1:9")
 
+    def pack(msg: Any) -> bytes:
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256  # (as MAVLink.send counts)
+        return frame
+
     def chunk(k: int) -> bytes:
-        return (mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300, 0, 0).pack(mav)
-                + mav.statustext_encode(6, f"text {k}".encode()).pack(mav)
-                + mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
-                                       mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0).pack(mav))
+        return (pack(mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300, 0, 0))
+                + pack(mav.statustext_encode(6, f"text {k}".encode()))
+                + pack(mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
+                                            mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0)))
 
     def delivered() -> list[str]:
         out = []
@@ -569,6 +575,10 @@ def test_decode_only_counts_every_frame_and_delivers_what_is_read() -> None:
     assert delivered() == ["RAW_IMU", "HEARTBEAT", "RAW_IMU", "STATUSTEXT", "HEARTBEAT"]
     assert link.messages_by_type == {"RAW_IMU": 5, "STATUSTEXT": 5, "HEARTBEAT": 5}
     assert link.stats.packets_lost == 0 and link.stats.crc_errors == 0
+    link.decode_only(["RAW_IMU"])
+    pack(mav.statustext_encode(6, b"lost on the way"))
+    link._feed(chunk(6))
+    assert link.stats.packets_lost == 1
 
 
 def test_blocks_of_rows_for_big_reads_and_their_messages_as_pymavlink_decodes_them() -> None:

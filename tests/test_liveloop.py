@@ -222,8 +222,9 @@ def test_the_heading_output_has_no_gap_across_solves(tmp_path):
 def vehicle_stream(seconds: float = 24.0, rate_hz: float = 50.0) -> list[bytes]:
     """Reads (bytes) of a vehicle's mag, attitude, position and clock messages, as the link
     gets them: the vehicle (1/1) reboots 14 s in (its clock back to 0.5 s) within a read,
-    another vehicle's RAW_IMU (2/1, the first 5 s) and our own echoed ATTITUDE (the link's
-    255/190) come in between, every 50th frame is lost on the way and a few come late."""
+    another vehicle's RAW_IMU (2/1, the first 5 s), our own echoed ATTITUDE (the link's
+    255/190) and VFR_HUD (read by nobody) come in between, every 50th frame is lost on the way
+    and a few come late."""
     from companion.link.mavlink import mavlink
 
     packers = {src: mavlink.MAVLink(None, *src) for src in ((1, 1), (2, 1), (255, 190))}
@@ -245,6 +246,8 @@ def vehicle_stream(seconds: float = 24.0, rate_hz: float = 50.0) -> list[bytes]:
                                                       100, 20, 0, 9000))]
         if step % 50 == 0:
             msgs.append((v, v.system_time_encode(1_700_000_000_000_000 + us, ms)))
+        if step % 4 == 0:  # read by nobody: counted, not decoded
+            msgs.append((v, v.vfr_hud_encode(1.0, 2.0, 90, 50, 10.0, 0.5)))
         if step % 37 == 0 and t < 5.0:
             o = packers[(2, 1)]
             msgs.append((o, o.raw_imu_encode(us, 0, 0, 1000, 0, 0, 0, 1, 2, 3, 0, 0)))
@@ -332,5 +335,6 @@ def test_blocks_of_rows_leave_the_collector_as_a_message_each_does(monkeypatch):
         assert a == b, name
     mag, attitude = one_by_one[0], one_by_one[1]  # (the rows since the reboot)
     assert len(attitude) > 400 and len(mag["RAW_IMU"]) > 400 and not mag["SCALED_IMU3"]
-    assert one_by_one[-1] == ["rebooted"] and one_by_one[-2] > 0
+    assert one_by_one[-1] == ["rebooted"] and 50 < one_by_one[-2] < 150  # (1 in 50 of some 4,200)
+    assert one_by_one[16]["VFR_HUD"] > 100
     assert one_by_one[16]["RAW_IMU"] > 2 * len(mag["RAW_IMU"])  # before it, another vehicle's

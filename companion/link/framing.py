@@ -106,6 +106,15 @@ _BLOCKED_SIZES = {mid: dtype.itemsize for mid, dtype in _BLOCKED_DTYPES.items()}
 BLOCKED_IDS = frozenset(BLOCKED_NAMES)
 
 
+class Skipped(NamedTuple):
+    """A frame of a type nobody reads (:attr:`Framer.decoded`): to be counted, not decoded."""
+
+    msgid: int
+    seq: int
+    system: int
+    component: int
+
+
 def frame_header(frame: bytes) -> tuple[int, int, int]:
     """Sequence number, system and component of a frame."""
     h = 4 if frame[0] == MARKER_V2 else 2
@@ -119,14 +128,16 @@ class RowBlock:
     (:attr:`Framer.blocked`): a Python object and a score of calls per message were most of
     the live loop's CPU at 400 Hz. ``arrival_s`` is set by the link."""
 
-    __slots__ = ("order", "payloads", "frames", "seqs", "source", "arrival_s", "_columns")
+    __slots__ = ("order", "payloads", "frames", "headers", "source", "arrival_s", "_columns")
 
     def __init__(self) -> None:
         self.order: list[int] = []  # message id of each row
         self.payloads: dict[int, list[bytes]] = {}  # by message id, in order
         self.frames: list[bytes] = []  # each row's whole frame
-        self.seqs: list[int] = []  # each row's sequence number (counted by the link in order)
-        self.source: tuple[int, int] | None = None  # every row's system and component, if one
+        # (msgid, seq, system, component) of every frame the block stands for, in order: its
+        # rows and the frames of types nobody reads that came between them (Framer.decoded)
+        self.headers: list[tuple[int, int, int, int]] = []
+        self.source: tuple[int, int] | None = None  # every such frame's sender, if one
         self.arrival_s = float("nan")
         self._columns: dict[str, tuple[Any, Any]] | None = None
 
@@ -175,20 +186,22 @@ class Framer:
                  counts: collections.Counter[str],
                  check_signature: Callable[[bytes, int, int], bool] | None = None,
                  signing_required: bool = False,
-                 skipped: Callable[[int, int, int, int], None] | None = None) -> None:
+                 skipped: bool = False) -> None:
         self._slow = slow
         self._counts = counts
         self._check_signature = check_signature
         self._signing_required = signing_required
         self._buf = b""
-        # the message ids ``slow`` decodes (None: all); a frame of another id that is not in
-        # FAST is only CRC-checked and handed to ``skipped(msgid, seq, system, component)``
+        # the message ids ``slow`` decodes (None: all); with ``skipped``, a frame of another id
+        # that is not in FAST is only CRC-checked and given as a Skipped item in its place (in
+        # the RowBlock then open, if one is: a block is not split by it), for the consumer to
+        # count in order with the others
         self.decoded: set[int] | None = None
         self._skipped = skipped
         # the ids of BLOCKED cut into RowBlocks, not decoded (None: none), in a read of at
         # least BLOCK_MIN_BYTES: an unsigned frame of one not from ``own`` (system, component:
         # ours, echoed by a router) goes in the RowBlock at the end of what feed returns, or in
-        # a new one there; neither counted nor decoded here
+        # a new one there; not decoded, and counted by the consumer with the block
         self.blocked: frozenset[int] | None = None
         self.own: tuple[int, int] | None = None
 
@@ -249,6 +262,7 @@ class Framer:
                         out.append(block)
                     elif block.source != src:
                         block.source = None
+                    block.headers.append((msgid, buf[h], *src))
                     block.order.append(msgid)
                     payloads = block.payloads.get(msgid)
                     if payloads is None:
@@ -257,16 +271,20 @@ class Framer:
                     payloads.append(buf[i + header:body_end].ljust(size, b"\0") if length <= size
                                     else buf[i + header:i + header + size])
                     block.frames.append(buf[i:end])
-                    block.seqs.append(buf[h])
                 i = end
                 continue
             decoder = decoders.get(msgid)
             if decoder is None and decoded is not None and msgid not in decoded \
-                    and self._skipped is not None:
-                if v2:
-                    self._skipped(msgid, buf[i + 4], buf[i + 5], buf[i + 6])
-                else:
-                    self._skipped(msgid, buf[i + 2], buf[i + 3], buf[i + 4])
+                    and self._skipped:
+                h = i + 4 if v2 else i + 2
+                skipped = Skipped(msgid, buf[h], buf[h + 1], buf[h + 2])
+                block = out[-1] if out and type(out[-1]) is RowBlock else None
+                if block is None:
+                    out.append(skipped)
+                else:  # counted with the block, in its place
+                    block.headers.append(skipped)
+                    if block.source != (skipped.system, skipped.component):
+                        block.source = None
                 i = end
                 continue
             frame = buf[i:end]

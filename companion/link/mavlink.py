@@ -70,8 +70,8 @@ from companion.link.endpoint import (
     parse_endpoint,
 )
 from companion.link.errors import LinkError, LinkTimeout
-from companion.link.framing import (BLOCKED, BLOCKED_IDS, BLOCKED_NAMES, NAMED_VALUE_FLOAT,
-                                    Framer, RowBlock, frame_v2, frame_header)
+from companion.link.framing import (BLOCKED, BLOCKED_IDS, NAMED_VALUE_FLOAT, Framer, RowBlock,
+                                    Skipped, frame_v2)
 from companion.link.signing import SigningParser, frame_is_signed, new_signing, raise_timestamp
 
 __all__ = ["AUTOPILOT_COMPONENT", "STREAM_OF_MESSAGE", "LinkEvent", "LinkStats", "MavlinkLink",
@@ -383,7 +383,7 @@ class MavlinkLink:
                                                                     component))
         self._framer = Framer(parser.parse_buffer, self._counts, check,
                               signing_required=self._signing is not None,
-                              skipped=self._skipped)
+                              skipped=True)
         self._apply_decoding()
         return parser
 
@@ -905,6 +905,9 @@ class MavlinkLink:
             return
         arrival_s = time.time()  # as a tlog records it: the heading output and the clock use it
         for msg in msgs or ():
+            if type(msg) is Skipped:  # (a type nobody reads: counted, in its place)
+                self._count(message_name(msg.msgid), msg.seq, (msg.system, msg.component))
+                continue
             if type(msg) is RowBlock:
                 self._count_rows(msg)
                 msg.arrival_s = arrival_s
@@ -966,27 +969,23 @@ class MavlinkLink:
         self._vehicle_boot_s = float(t[-1])
 
     def _count_rows(self, block: RowBlock) -> None:
-        """:meth:`_count` of every row of a block, in order; one source's at once."""
+        """:meth:`_count` of every frame a block stands for, in order; one sender's at once."""
         src = block.source
-        if src is None:  # several senders: one by one
-            for msgid, frame in zip(block.order, block.frames):
-                seq, system, component = frame_header(frame)
-                self._count(BLOCKED_NAMES[msgid], seq, (system, component))
-            return
-        seqs = np.array(block.seqs)
-        last = self._last_seq.get(src)
-        before = np.empty_like(seqs)
-        before[0] = seqs[0] - 1 if last is None else last
-        before[1:] = seqs[:-1]
-        gaps = (seqs - before - 1) % 256
-        if not np.all(gaps < 128):  # a packet came late: the rule of _count, one by one
-            for msgid, seq in zip(block.order, block.seqs):
-                self._count(BLOCKED_NAMES[msgid], seq, src)
-            return
-        for msgid, rows in block.payloads.items():
-            self._by_type[BLOCKED_NAMES[msgid]] += len(rows)
-        self._counts["packets_lost"] += int(gaps.sum())
-        self._last_seq[src] = int(seqs[-1])
+        if src is not None:
+            seqs = np.array([h[1] for h in block.headers])
+            last = self._last_seq.get(src)
+            before = np.empty_like(seqs)
+            before[0] = seqs[0] - 1 if last is None else last
+            before[1:] = seqs[:-1]
+            gaps = (seqs - before - 1) % 256
+            if np.all(gaps < 128):  # (no packet late: the rule of _count, at once)
+                for msgid, n in collections.Counter(h[0] for h in block.headers).items():
+                    self._by_type[message_name(msgid)] += n
+                self._counts["packets_lost"] += int(gaps.sum())
+                self._last_seq[src] = int(seqs[-1])
+                return
+        for msgid, seq, system, component in block.headers:  # several senders, or one late
+            self._count(message_name(msgid), seq, (system, component))
 
     def _count(self, mtype: str, seq: int, src: tuple[int, int]) -> bool:
         """A message counted (by type, and the packets lost before it); False: our own."""
@@ -999,10 +998,6 @@ class MavlinkLink:
             self._counts["packets_lost"] += gap
             self._last_seq[src] = seq
         return True
-
-    def _skipped(self, msgid: int, seq: int, system: int, component: int) -> None:
-        """A frame of a type nobody reads (:meth:`decode_only`): counted, not decoded."""
-        self._count(message_name(msgid), seq, (system, component))
 
     def deliver_blocks(self, on: bool) -> None:
         """The :attr:`messages` inbox's consumer takes the RAW_IMU, SCALED_IMU2/3 and ATTITUDE
