@@ -22,7 +22,9 @@ wire (zero-padded back to the message's length here).
 
 With :attr:`Framer.blocked` set (the live service's inbox, :meth:`MavlinkLink.deliver_blocks`),
 a read of at least ``BLOCK_MIN_BYTES`` hands its RAW_IMU, SCALED_IMUn and ATTITUDE frames over
-as :class:`RowBlock` items instead, undecoded: the collector takes a block's rows at once.
+as :class:`RowBlock` items instead, undecoded: the collector takes a block's rows at once. A
+frame only counted (:attr:`Framer.decoded`) comes as a :class:`Skipped` item in its place, so
+that the link counts every frame in the order it came.
 """
 
 from __future__ import annotations
@@ -100,10 +102,10 @@ for _name in FAST:
 BLOCKED = ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE")  # what may come as RowBlocks
 BLOCK_MIN_BYTES = 2048  # a shorter read (some 50 frames) is decoded a message each: numpy's
 # cost per block (some 100 µs on this machine) outweighs what it saves below that
-BLOCKED_NAMES = {int(_message_class(n)[0]._id): n for n in BLOCKED}  # by message id
-_BLOCKED_DTYPES = {mid: DTYPES[n] for mid, n in BLOCKED_NAMES.items()}
+_BLOCKED_NAMES = {int(_message_class(n)[0]._id): n for n in BLOCKED}  # by message id
+_BLOCKED_DTYPES = {mid: DTYPES[n] for mid, n in _BLOCKED_NAMES.items()}
 _BLOCKED_SIZES = {mid: dtype.itemsize for mid, dtype in _BLOCKED_DTYPES.items()}
-BLOCKED_IDS = frozenset(BLOCKED_NAMES)
+BLOCKED_IDS = frozenset(_BLOCKED_NAMES)
 
 
 class Skipped(NamedTuple):
@@ -123,10 +125,12 @@ def frame_header(frame: bytes) -> tuple[int, int, int]:
 
 class RowBlock:
     """Frames of :data:`BLOCKED` types that came one after another in a read (no other frame
-    decoded between them), kept as their payloads (zero-padded to the message's length),
-    frames and sequence numbers, in order, for a consumer that takes them with numpy
-    (:attr:`Framer.blocked`): a Python object and a score of calls per message were most of
-    the live loop's CPU at 400 Hz. ``arrival_s`` is set by the link."""
+    decoded between them), kept as their payloads (zero-padded to the message's length) and
+    frames, in order, with the headers of all the frames the block stands for (its rows', and
+    those of types nobody reads that came between them, to be counted), for a consumer that
+    takes the rows with numpy (:attr:`Framer.blocked`): a Python object and a score of calls
+    per message were most of the live loop's CPU at 400 Hz. ``arrival_s`` is set by the
+    link."""
 
     __slots__ = ("order", "payloads", "frames", "headers", "source", "arrival_s", "_columns")
 
@@ -150,7 +154,7 @@ class RowBlock:
         if self._columns is None:
             order = np.array(self.order) if len(self.payloads) > 1 else None
             self._columns = {
-                BLOCKED_NAMES[mid]: (np.arange(len(rows)) if order is None else
+                _BLOCKED_NAMES[mid]: (np.arange(len(rows)) if order is None else
                                       np.flatnonzero(order == mid),
                                       np.frombuffer(b"".join(rows), _BLOCKED_DTYPES[mid]))
                 for mid, rows in self.payloads.items()}
