@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
 import os
 import socket
@@ -51,6 +52,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # (its helpers: SITL, packing)
 
 import sitl  # noqa: E402
 from companion import service  # noqa: E402
@@ -216,7 +218,6 @@ async def measured(endpoint: str, rate_hz: float, seconds: float, warmup_s: floa
 def sitl_rows(seconds: float, rate_hz: float = 50.0) -> list[str]:
     """:func:`measured` beside real ArduPilot SITL at real time (module doc), or the reason
     it was skipped."""
-    sys.path.insert(0, str(ROOT / "tests"))
     from helpers import ardupilot_sitl as ap
 
     why = ap.unavailable()
@@ -278,13 +279,10 @@ def fixed_costs() -> dict[str, float]:
             await asyncio.sleep(0.005)
         return 1e6 * (time.process_time() - t0) / n
 
+    from helpers.tlog import pack_counted
+
     mav = mavlink.MAVLink(None, 1, 1)
-
-    def pack(msg) -> bytes:
-        frame = msg.pack(mav)
-        mav.seq = (mav.seq + 1) % 256  # (as MAVLink.send counts)
-        return frame
-
+    pack = functools.partial(pack_counted, mav)  # (sequence numbers as a vehicle sends them)
     frames = []
     for k in range(3600):
         t_s = 1000.0 + 0.002 * k

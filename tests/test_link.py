@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import os
 import pty
 import random
@@ -39,6 +40,7 @@ from companion.link import (
 from sitl.autopilot import Simulator
 from sitl.scenario import load_scenario
 from sitl.server import BackgroundServer
+from helpers.tlog import pack_counted
 from helpers.waiting import until
 
 T = TypeVar("T")
@@ -543,12 +545,8 @@ def test_decode_only_counts_every_frame_and_delivers_what_is_read() -> None:
     their order among the others) but not delivered; HEARTBEAT always is, and so is what an
     open subscription waits for."""
     mav = mavlink.MAVLink(None, 1, 1)
+    pack = functools.partial(pack_counted, mav)
     link = MavlinkLink("tcp:127.0.0.1:9")
-
-    def pack(msg: Any) -> bytes:
-        frame = msg.pack(mav)
-        mav.seq = (mav.seq + 1) % 256  # (as MAVLink.send counts)
-        return frame
 
     def chunk(k: int) -> bytes:
         return (pack(mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300, 0, 0))
@@ -589,12 +587,8 @@ def test_blocks_of_rows_for_big_reads_and_their_messages_as_pymavlink_decodes_th
     from companion.link.framing import BLOCK_MIN_BYTES, RowBlock
 
     mav = mavlink.MAVLink(None, 1, 1)
+    pack = functools.partial(pack_counted, mav)
     link = MavlinkLink("tcp:127.0.0.1:9")
-
-    def pack(msg: Any) -> bytes:
-        frame = msg.pack(mav)
-        mav.seq = (mav.seq + 1) % 256  # (as MAVLink.send counts)
-        return frame
 
     def frames(k: int) -> list[bytes]:
         out = []

@@ -17,6 +17,7 @@ from companion.live import FLUSH_PERIOD_S, Collector
 from companion.pipeline import Settings
 from companion.samples import CompassSamples, SampleReservoir
 from companion.schedule import SolveSchedule
+from helpers.tlog import pack_counted
 
 
 def chunk(heading_deg: float, n: int = 400, t0_s: float = 0.0, roll_deg: float = 10.0,
@@ -256,8 +257,7 @@ def vehicle_stream(seconds: float = 24.0, rate_hz: float = 50.0) -> list[bytes]:
             msgs.append((o, o.attitude_encode(ms, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0)))
         for mav, msg in msgs:
             k += 1
-            frame = msg.pack(mav)
-            mav.seq = (mav.seq + 1) % 256  # (as MAVLink.send counts)
+            frame = pack_counted(mav, msg)
             if k % 50:
                 frames.append(frame)
     for k in (2000, 2600, 3200, 3800):  # packets late

@@ -103,6 +103,14 @@ class Truth:
         return np.asarray(value if key is None else value[key], dtype=float)
 
 
+def pack_counted(mav: Any, msg: Any) -> bytes:
+    """``msg`` packed by ``mav`` with its sequence number, then the number moved on, as
+    ``MAVLink.send`` does (``pack`` alone leaves it)."""
+    frame = msg.pack(mav)
+    mav.seq = (mav.seq + 1) % 256
+    return frame
+
+
 def _f32(x: float) -> float:
     return float(np.float32(x))
 
