@@ -540,6 +540,62 @@ def test_paced_udp_reads_every_datagram_waiting_once_a_period() -> None:
     run(main())
 
 
+def test_paced_udp_reads_before_a_small_receive_buffer_overflows(monkeypatch) -> None:
+    """UDP has no flow control: paced, the datagrams wait in the socket's receive buffer, so
+    the period shrinks to what the buffer holds at their rate. With a buffer of some 8
+    datagrams (the kernel's smallest) and a vehicle sending 5 every 50 ms, a read once the
+    0.2 s asked would lose half of them; none is lost, and a read still takes several."""
+    monkeypatch.setattr("companion.link.endpoint._UDP_RCVBUF_BYTES", 4096)  # (Linux: 8 KiB)
+    pace_s, window_s, burst = 0.2, 2.0, 5
+    mav = mavlink.MAVLink(None, 1, 1)
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.setblocking(False)
+
+    async def send(loop: asyncio.AbstractEventLoop) -> None:
+        _, peer = await loop.sock_recvfrom(vehicle, 1024)  # the link's first heartbeat
+        k = 0
+        while True:
+            vehicle.sendto(mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
+                                                mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                                                0).pack(mav), peer)
+            for _ in range(20):
+                for _ in range(burst):
+                    k += 1
+                    vehicle.sendto(mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300,
+                                                      0, 0).pack(mav), peer)
+                await asyncio.sleep(0.05)
+
+    async def main() -> None:
+        got: list[int] = []
+        link = MavlinkLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", source_system=42)
+        reads = count_reads(link)
+        sender = asyncio.create_task(send(asyncio.get_running_loop()))
+        async with link:
+            await link.wait_vehicle(10.0)
+            transport = link.transport
+            assert transport is not None and transport._capacity <= 10, transport._capacity
+            task = asyncio.create_task(collect_raw_imu(link, got))
+            link.pace(pace_s)
+            await until(lambda: transport._pace_s > 0, 10.0, "the datagrams' rate measured")
+            await asyncio.sleep(0.5)
+            t0, n0, k0 = time.monotonic(), len(reads), len(got)
+            await asyncio.sleep(window_s)
+            elapsed_s, paced_reads, received = time.monotonic() - t0, len(reads) - n0, \
+                len(got) - k0
+            shortened_s = transport._pace_s
+            task.cancel()
+            sender.cancel()
+        vehicle.close()
+        assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
+        # 8 datagrams held at 100 a second: 80 ms; a quarter of it
+        assert shortened_s < 0.25 * pace_s, shortened_s
+        assert received >= 0.5 * elapsed_s * burst / 0.05  # (a loaded machine sends late)
+        assert paced_reads < 0.6 * received, (paced_reads, received)  # not a read a datagram
+
+    run(main())
+
+
 def test_decode_only_counts_every_frame_and_delivers_what_is_read() -> None:
     """MavlinkLink.decode_only: frames of other types are counted (by type, packets lost, in
     their order among the others) but not delivered; HEARTBEAT always is, and so is what an
