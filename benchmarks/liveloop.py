@@ -38,6 +38,7 @@ verified, scored on the simulator's truth.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import functools
 import math
@@ -328,14 +329,88 @@ def fixed_costs() -> dict[str, float]:
             "block_us": block_us, "publish_us": publish_us, "load": os.getloadavg()[0]}
 
 
-def fixed_rows() -> list[str]:
+def wakeup_costs(period_s: float, n: int = 100) -> dict[str, float]:
+    """µs of CPU a wake-up after sleeping ``period_s`` (an output period: what ran before is
+    out of the caches by then): the process in the kernel alone (epoll), and an asyncio task."""
+    import select
+
+    poll = select.epoll()
+    t0 = time.process_time()
+    for _ in range(n):
+        poll.poll(period_s)
+    kernel_us = 1e6 * (time.process_time() - t0) / n
+    poll.close()
+
+    async def task() -> float:
+        t0 = time.process_time()
+        for _ in range(n):
+            await asyncio.sleep(period_s)
+        return 1e6 * (time.process_time() - t0) / n
+
+    return {"kernel_us": kernel_us, "asyncio_us": asyncio.run(task())}
+
+
+async def floor_cost(rate_hz: float, seconds: float, frame: bool) -> float:
+    """CPU µs a message of the least a Python reader of the stream can do at real time: an
+    asyncio protocol on the simulator's TCP socket (RAW_IMU, SCALED_IMU2 and ATTITUDE at
+    ``rate_hz``), reading once an output period (the reading paused between, as the link's
+    pacing does) and dropping the bytes, or (``frame``) cutting them into the messages the
+    companion's framer decodes; nothing else."""
+    from companion.link.framing import Framer
+    from companion.link.mavlink import mavlink
+
+    port = free_port()
+    sim = start_sim(port, rate_hz)
+    try:
+        loop = asyncio.get_running_loop()
+        framer = Framer(lambda frame: [], collections.Counter())
+        frames = [0]
+
+        class Reader(asyncio.Protocol):
+            def connection_made(self, transport) -> None:
+                self.transport = transport
+
+            def data_received(self, data: bytes) -> None:
+                frames[0] += data.count(b"\xfd") if not frame else len(framer.feed(data))
+                self.transport.pause_reading()
+                loop.call_later(1.0 / NVF_HZ, self.transport.resume_reading)
+
+        transport, _ = await loop.create_connection(Reader, "127.0.0.1", port)
+        mav = mavlink.MAVLink(None, 255, 190)
+        for msgid in (mavlink.MAVLINK_MSG_ID_RAW_IMU, mavlink.MAVLINK_MSG_ID_SCALED_IMU2,
+                      mavlink.MAVLINK_MSG_ID_ATTITUDE):
+            transport.write(mav.command_long_encode(
+                1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msgid, 1e6 / rate_hz, 0, 0, 0, 0,
+                0).pack(mav))
+        await asyncio.sleep(5.0)
+        cpu0, n0 = time.process_time(), frames[0]
+        await asyncio.sleep(seconds)
+        cpu, n = time.process_time() - cpu0, frames[0] - n0
+        transport.close()
+    finally:
+        sim.terminate()
+        sim.wait(10)
+    return 1e6 * cpu / max(n, 1)
+
+
+def fixed_rows(rate_hz: float = 50.0, seconds: float = 20.0) -> list[str]:
     f = fixed_costs()
+    w = wakeup_costs(1.0 / NVF_HZ)
+    read_us, frame_us = (asyncio.run(floor_cost(rate_hz, seconds, frame))
+                         for frame in (False, True))
     return [f"Made of (this machine, now, load average {f['load']:.1f} on {os.cpu_count()} "
             f"cores): a blocking wake-up of the event loop {f['wakeup_us']:.0f} µs of CPU; the "
             f"per-message path warm (framing, dispatch, the collector) {f['message_us']:.1f} µs "
             f"a message in reads of 27 (a message each), {f['block_us']:.1f} µs in reads of 270 "
             "(RowBlocks); "
-            f"a heading made and published (5 NAMED_VALUE_FLOAT packed) {f['publish_us']:.0f} µs."]
+            f"a heading made and published (5 NAMED_VALUE_FLOAT packed) {f['publish_us']:.0f} µs.",
+            "",
+            f"The floor at {rate_hz:g} Hz (what any Python reader of the stream pays here, once "
+            f"an output period, {1e3 / NVF_HZ:.0f} ms): a wake-up after sleeping that long costs "
+            f"{w['kernel_us']:.0f} µs of CPU in the kernel alone and {w['asyncio_us']:.0f} µs as "
+            f"an asyncio task (its code is out of the caches by then); an asyncio protocol that "
+            f"only reads the simulator's socket then costs {read_us:.1f} µs a message, "
+            f"{frame_us:.1f} µs if it also cuts the bytes into messages ({seconds:g} s each)."]
 
 
 def table(results: list[tuple[str, dict[str, float]]]) -> list[str]:
