@@ -17,6 +17,10 @@ and the smallest arrival-minus-boot-time offset of the window: time waiting in t
 counts, since the link reads once an output period). Latency is the time from the link's
 read of that sample (its arrival stamp) to the send.
 
+What the figures are made of follows the table (:func:`fixed_rows`): the per-message path
+warm, and the floor at 50 Hz — what a Python reader that does nothing but read the socket
+once an output period (and cut the bytes into messages) pays on this machine.
+
 ``--sitl``: the same figures with the companion against the real ArduRover SITL of
 ``../shared/ardupilot-sitl`` at real time (started by the tests' harness,
 tests/helpers/ardupilot_sitl.py; its ground station, in a process of its own so that its CPU
