@@ -367,15 +367,18 @@ async def floor_cost(rate_hz: float, seconds: float, frame: bool) -> float:
     sim = start_sim(port, rate_hz)
     try:
         loop = asyncio.get_running_loop()
-        framer = Framer(lambda frame: [], collections.Counter())
-        frames = [0]
+        framer = Framer(lambda _: [], collections.Counter())
+        frames, kept = [0], []  # (reading only: the bytes kept, their frames counted after)
 
         class Reader(asyncio.Protocol):
             def connection_made(self, transport) -> None:
                 self.transport = transport
 
             def data_received(self, data: bytes) -> None:
-                frames[0] += data.count(b"\xfd") if not frame else len(framer.feed(data))
+                if frame:
+                    frames[0] += len(framer.feed(data))
+                else:
+                    kept.append(data)
                 self.transport.pause_reading()
                 loop.call_later(1.0 / NVF_HZ, self.transport.resume_reading)
 
@@ -387,10 +390,13 @@ async def floor_cost(rate_hz: float, seconds: float, frame: bool) -> float:
                 1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msgid, 1e6 / rate_hz, 0, 0, 0, 0,
                 0).pack(mav))
         await asyncio.sleep(5.0)
-        cpu0, n0 = time.process_time(), frames[0]
+        cpu0, n0, k0 = time.process_time(), frames[0], len(kept)
         await asyncio.sleep(seconds)
-        cpu, n = time.process_time() - cpu0, frames[0] - n0
+        cpu, n, k = time.process_time() - cpu0, frames[0] - n0, len(kept)
         transport.close()
+        if not frame:
+            framer.feed(b"".join(kept[:k0]))  # (up to the window: a frame cut there)
+            n = len(framer.feed(b"".join(kept[k0:k])))
     finally:
         sim.terminate()
         sim.wait(10)
