@@ -488,11 +488,13 @@ def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
     run(main())
 
 
-def test_paced_udp_reads_every_datagram_waiting_once_a_period() -> None:
-    """UDP paced too (udpout to a vehicle sending a RAW_IMU datagram every 10 ms): once the
-    datagrams' rate is measured (a second), the link reads at most once a period, every
-    datagram that waited in one callback, and every message arrives, in order."""
-    pace_s, window_s = 0.1, 1.5
+def paced_udp_window(burst: int, period_s: float, pace_s: float, window_s: float
+                     ) -> dict[str, Any]:
+    """A link on ``udpout`` to a vehicle sending ``burst`` RAW_IMU datagrams (their stamps
+    1, 2, ...) every ``period_s`` and a HEARTBEAT before every hundredth, paced at
+    ``pace_s``: once the datagrams' rate is measured (a second) and half a second more, what a
+    window of ``window_s`` gave: its length, the link's reads in it, the RAW_IMU delivered in
+    it and all the stamps delivered, the transport's read period and datagrams held."""
     mav = mavlink.MAVLink(None, 1, 1)
     vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     vehicle.bind(("127.0.0.1", 0))
@@ -502,42 +504,54 @@ def test_paced_udp_reads_every_datagram_waiting_once_a_period() -> None:
         _, peer = await loop.sock_recvfrom(vehicle, 1024)  # the link's first heartbeat
         k = 0
         while True:
-            k += 1
-            if k % 100 == 1:
-                vehicle.sendto(mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
-                                                    mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
-                                                    0).pack(mav), peer)
-            vehicle.sendto(mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300, 0,
-                                              0).pack(mav), peer)
-            await asyncio.sleep(0.01)
+            for _ in range(burst):
+                k += 1
+                if k % 100 == 1:
+                    vehicle.sendto(mav.heartbeat_encode(
+                        mavlink.MAV_TYPE_SURFACE_BOAT, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0,
+                        0, 0).pack(mav), peer)
+                vehicle.sendto(mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300, 0,
+                                                  0).pack(mav), peer)
+            await asyncio.sleep(period_s)
 
-    async def main() -> None:
+    async def main() -> dict[str, Any]:
         got: list[int] = []
         link = MavlinkLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", source_system=42)
         reads = count_reads(link)
         sender = asyncio.create_task(send(asyncio.get_running_loop()))
         async with link:
             await link.wait_vehicle(10.0)
-
-            task = asyncio.create_task(collect_raw_imu(link, got))
-            link.pace(pace_s)
             transport = link.transport
             assert transport is not None
+            task = asyncio.create_task(collect_raw_imu(link, got))
+            link.pace(pace_s)
             await until(lambda: transport._pace_s > 0, 10.0, "the datagrams' rate measured")
-            assert transport._pace_s == pytest.approx(pace_s)  # 100 a second: far within
+            await asyncio.sleep(0.5)
             t0, n0, k0 = time.monotonic(), len(reads), len(got)
             await asyncio.sleep(window_s)
-            elapsed_s, paced_reads, received = time.monotonic() - t0, len(reads) - n0, \
-                len(got) - k0
+            window = {"elapsed_s": time.monotonic() - t0, "reads": len(reads) - n0,
+                      "received": len(got) - k0, "got": got, "pace_s": transport._pace_s,
+                      "capacity": transport._capacity}
             task.cancel()
             sender.cancel()
         vehicle.close()
-        assert paced_reads <= elapsed_s / pace_s + 2, (paced_reads, elapsed_s)
-        assert received >= 0.5 * elapsed_s / 0.01  # (the sender is late on a loaded machine)
-        assert paced_reads < 0.3 * received, (paced_reads, received)  # several datagrams a read
-        assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
+        return window
 
-    run(main())
+    return run(main())
+
+
+def test_paced_udp_reads_every_datagram_waiting_once_a_period() -> None:
+    """UDP paced too (udpout to a vehicle sending a RAW_IMU datagram every 10 ms): once the
+    datagrams' rate is measured (a second), the link reads at most once a period, every
+    datagram that waited in one callback, and every message arrives, in order."""
+    pace_s = 0.1
+    w = paced_udp_window(1, 0.01, pace_s, 1.5)
+    got = w["got"]
+    assert w["pace_s"] == pytest.approx(pace_s)  # 100 a second: far within the buffer
+    assert w["reads"] <= w["elapsed_s"] / pace_s + 2, (w["reads"], w["elapsed_s"])
+    assert w["received"] >= 0.5 * w["elapsed_s"] / 0.01  # (the sender is late when loaded)
+    assert w["reads"] < 0.3 * w["received"], (w["reads"], w["received"])  # several a read
+    assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
 
 
 def test_paced_udp_reads_before_a_small_receive_buffer_overflows(monkeypatch) -> None:
@@ -546,54 +560,15 @@ def test_paced_udp_reads_before_a_small_receive_buffer_overflows(monkeypatch) ->
     datagrams (the kernel's smallest) and a vehicle sending 5 every 50 ms, a read once the
     0.2 s asked would lose half of them; none is lost, and a read still takes several."""
     monkeypatch.setattr("companion.link.endpoint._UDP_RCVBUF_BYTES", 4096)  # (Linux: 8 KiB)
-    pace_s, window_s, burst = 0.2, 2.0, 5
-    mav = mavlink.MAVLink(None, 1, 1)
-    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    vehicle.bind(("127.0.0.1", 0))
-    vehicle.setblocking(False)
-
-    async def send(loop: asyncio.AbstractEventLoop) -> None:
-        _, peer = await loop.sock_recvfrom(vehicle, 1024)  # the link's first heartbeat
-        k = 0
-        while True:
-            vehicle.sendto(mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT,
-                                                mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
-                                                0).pack(mav), peer)
-            for _ in range(20):
-                for _ in range(burst):
-                    k += 1
-                    vehicle.sendto(mav.raw_imu_encode(k, 0, 0, 1000, 0, 0, 0, 200, -100, 300,
-                                                      0, 0).pack(mav), peer)
-                await asyncio.sleep(0.05)
-
-    async def main() -> None:
-        got: list[int] = []
-        link = MavlinkLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", source_system=42)
-        reads = count_reads(link)
-        sender = asyncio.create_task(send(asyncio.get_running_loop()))
-        async with link:
-            await link.wait_vehicle(10.0)
-            transport = link.transport
-            assert transport is not None and transport._capacity <= 10, transport._capacity
-            task = asyncio.create_task(collect_raw_imu(link, got))
-            link.pace(pace_s)
-            await until(lambda: transport._pace_s > 0, 10.0, "the datagrams' rate measured")
-            await asyncio.sleep(0.5)
-            t0, n0, k0 = time.monotonic(), len(reads), len(got)
-            await asyncio.sleep(window_s)
-            elapsed_s, paced_reads, received = time.monotonic() - t0, len(reads) - n0, \
-                len(got) - k0
-            shortened_s = transport._pace_s
-            task.cancel()
-            sender.cancel()
-        vehicle.close()
-        assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
-        # 8 datagrams held at 100 a second: 80 ms; a quarter of it
-        assert shortened_s < 0.25 * pace_s, shortened_s
-        assert received >= 0.5 * elapsed_s * burst / 0.05  # (a loaded machine sends late)
-        assert paced_reads < 0.6 * received, (paced_reads, received)  # not a read a datagram
-
-    run(main())
+    pace_s, burst = 0.2, 5
+    w = paced_udp_window(burst, 0.05, pace_s, 2.0)
+    got = w["got"]
+    assert w["capacity"] <= 10, w["capacity"]
+    assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
+    # 8 datagrams held at 100 a second: 80 ms; a quarter of it
+    assert w["pace_s"] < 0.25 * pace_s, w["pace_s"]
+    assert w["received"] >= 0.5 * w["elapsed_s"] * burst / 0.05  # (a loaded machine is late)
+    assert w["reads"] < 0.6 * w["received"], (w["reads"], w["received"])  # several a read
 
 
 def test_decode_only_counts_every_frame_and_delivers_what_is_read() -> None:
