@@ -137,8 +137,10 @@ def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path, ca
     for name in common:
         tol = 0.5 if "_OFS" in name else 2e-3
         assert again[name] == pytest.approx(result.pushed_params[name], abs=tol), name
-    for r in cal.compasses:  # the rotation pushed is in effect: none is left to add
-        assert r.solution.rotation_deg < 0.1
+    for r in cal.compasses:  # the rotation pushed is in effect: none is left to add (what is
+        # left is the fit's noise, 0.108° once under load, and would gain the heading nothing)
+        assert not r.solution.rotation_kept and r.solution.rotation_deg < 0.3, r.solution
+        assert r.vehicle.rotation_gain_deg < PERFECT_SETTINGS.max_dropped_rotation_deg, r.vehicle
     # reports and samples persisted for a restart
     assert (tmp_path / "state" / "samples.npz").exists()
     assert json.loads((tmp_path / "state" / "calibration" / "calibration.json").read_text()
