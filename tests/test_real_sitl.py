@@ -41,9 +41,14 @@ def said(caplog: pytest.LogCaptureFixture, text: str) -> list[str]:
     return [r.getMessage() for r in caplog.records if text in r.getMessage()]
 
 
-async def _sea(gcs: ap.Gcs, *, errors: bool = True) -> None:
+# A rough sea (about ±11° of roll and pitch): the yaw-free solve sees the terms coupling the
+# vertical to the horizontal in about 5 simulated minutes, against 15 in the moderate one
+ROUGH_SEA = {**ap.WAVES, "SIM_WAVE_AMP": 3.0}
+
+
+async def _sea(gcs: ap.Gcs, *, errors: bool = True, waves: dict[str, float] = ap.WAVES) -> None:
     """Waves, compass 1 disturbed, armed (forced) and circling."""
-    await gcs.set_params({"ARMING_CHECK": 0.0, **ap.WAVES,
+    await gcs.set_params({"ARMING_CHECK": 0.0, **waves,
                           **(ap.injected_errors() if errors else {})})
     await gcs.wait_gps()
     await gcs.arm()
@@ -77,7 +82,7 @@ def test_streams_are_negotiated_as_sitl_answers_them(tmp_path: Path) -> None:
 
 def test_live_push_at_sea_pending_until_disarmed_then_heading_against_simstate(
         tmp_path: Path) -> None:
-    """``companion run --push --reboot`` (its own process) at sea — waves, circles, compass 1
+    """``companion run --push --reboot`` (its own process) at sea — rough, circles, compass 1
     disturbed, EK3_SRC1_YAW = 1: it names the yaw-free reference, becomes READY, and its push,
     refused while the boat is armed, waits (PENDING, nothing written) and goes, verified, when
     the boat disarms. Then, circling again, each compass's heading against SIMSTATE (SITL's
@@ -89,7 +94,7 @@ def test_live_push_at_sea_pending_until_disarmed_then_heading_against_simstate(
 
     async def main():
         async with ap.Gcs(sitl) as gcs:
-            await _sea(gcs)
+            await _sea(gcs, waves=ROUGH_SEA)
             dec = await _declination_deg(gcs)
             initial = await gcs.read(["COMPASS_OFS_X", "COMPASS_OFS_Y", "COMPASS_DIA_X"])
             companion = ap.CompanionProcess(
