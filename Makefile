@@ -14,8 +14,10 @@ $(BIN)/.installed: pyproject.toml
 demo: $(BIN)/.installed
 	$(BIN)/companion demo
 
+# Two workers (pytest-xdist), one a core: many tests wait on a simulator, a socket or a
+# subprocess, so the suite takes about 8 minutes here instead of 14 (`pytest -q` runs it serially)
 test: $(BIN)/.installed test-tools
-	PATH="$$PATH:/usr/sbin" $(BIN)/python -m pytest -q
+	PATH="$$PATH:/usr/sbin" $(BIN)/python -m pytest -q -n 2 --dist worksteal
 
 # What the tests run for real besides Python: mosquitto (the MQTT tests' broker), Debian's
 # chromium and its driver (the browser tests; nothing is fetched at test time). Installed with
