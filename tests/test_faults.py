@@ -283,14 +283,14 @@ def test_100_disconnect_cycles_leave_memory_tasks_and_fds_flat(
         while link.messages.get_nowait() is not None:  # the application's part: consume
             pass
 
-    async def main() -> dict[str, float]:
+    async def main() -> dict[str, object]:
         link = await connect_when_listening(url)
         try:
             await link.wait_vehicle(10.0)
             for i in range(3):  # warm up: first reconnect, logging, caches
                 await cycle(link, i)
             gc.collect()
-            fds0, tasks0 = open_fds(), len(asyncio.all_tasks())
+            fds0, tasks0 = open_fds(), asyncio.all_tasks()
             threads0, rss0 = threading.active_count(), rss_mb()
             reconnects0, t0 = link.stats.reconnects, time.monotonic()
             tracemalloc.start()
@@ -301,7 +301,9 @@ def test_100_disconnect_cycles_leave_memory_tasks_and_fds_flat(
                 grown_b, _ = tracemalloc.get_traced_memory()
             finally:
                 tracemalloc.stop()
-            return {"fds": open_fds() - fds0, "tasks": len(asyncio.all_tasks()) - tasks0,
+            tasks = asyncio.all_tasks()
+            return {"fds": open_fds() - fds0, "tasks": len(tasks) - len(tasks0),
+                    "new_tasks": sorted(t.get_coro().__qualname__ for t in tasks - tasks0),
                     "threads": threading.active_count() - threads0, "rss_mb": rss_mb() - rss0,
                     "traced_mb": grown_b / 2**20, "crc": link.stats.crc_errors,
                     "reconnects": link.stats.reconnects - reconnects0,
@@ -314,7 +316,9 @@ def test_100_disconnect_cycles_leave_memory_tasks_and_fds_flat(
         got = run(main(), timeout_s=600.0)  # 100 outages: slow on a loaded machine
     assert CYCLES <= got["reconnects"] <= got["outages"] + 2, got  # one per outage at most
     assert abs(got["fds"]) <= 2, got
-    assert got["tasks"] == 0 and got["threads"] == 0, got
+    # the streams' restore after a reconnect may still be running at either count (it waits for
+    # the heartbeat the cycle has just seen); a task leaked per cycle would leave 100
+    assert abs(got["tasks"]) <= 1 and got["threads"] == 0, got
     assert got["traced_mb"] < 0.25, got  # net Python allocations over 100 cycles (~0.02)
     assert got["rss_mb"] < 8.0, got  # tracemalloc's own bookkeeping included
     assert got["crc"] == 0
