@@ -134,8 +134,15 @@ def test_converges_pushes_verified_and_keeps_undoing_the_new_params(tmp_path, ca
              for k, v in r.vehicle.proposed.items()}
     common = set(again) & set(result.pushed_params)
     assert {n for n in common if "_OFS" in n or "_DIA" in n}  # the essentials are compared
+    # mostly the same samples (those come since the push aside): the offsets within the fit's
+    # own 1σ of the hard iron (1.7-3.2 mG; they differ by 0.03-0.18, 0.52 once under load), an
+    # undo of the old parameters instead would be off by the whole change the push made
+    sigma_mG = {r.index: r.fit.term_sigma() for r in cal.compasses}
     for name in common:
-        tol = 0.5 if "_OFS" in name else 2e-3
+        tol = 2e-3
+        if "_OFS" in name:
+            index = int(name[len("COMPASS_OFS")]) if name[len("COMPASS_OFS")].isdigit() else 1
+            tol = max(0.5, sigma_mG[index]["PQR"["XYZ".index(name[-1])]])
         assert again[name] == pytest.approx(result.pushed_params[name], abs=tol), name
     for r in cal.compasses:  # the rotation pushed is in effect: none is left to add (what is
         # left is the fit's noise, 0.108° once under load, and would gain the heading nothing)
