@@ -204,6 +204,7 @@ class Collector:
         self.lag_s = settings.lag_s or 0.0  # magnetometer behind attitude, applied at align
         self._lag_sum = [0.0, 0.0]  # Σ τ/σ², Σ 1/σ² of the chunks since the last update
         self.lag_known = settings.lag_s is not None  # given, measured or restored
+        self._aligned_flushes = 0  # whose turn it is to measure the lag by its own fit (_align)
 
     # --- state ---------------------------------------------------------------------------
     def set_state(self, state: State) -> None:
@@ -389,6 +390,11 @@ class Collector:
             _trim(rows, cut - CONTEXT_S, cut)  # no reference now: skip
             return _Flushed(rows, {i: cut for i in last_cut}, epoch, 0)
         added = 0
+        # before a calibration, the lag is measured by a chunk's own fit (a yaw-free one, some
+        # 40 ms, is most of a flush's cost): on one compass a flush, in turn, since all share it
+        measured = [m.index for m in data.mags if self.settings.compass in (None, m.index)]
+        self._aligned_flushes += 1
+        turn = measured[self._aligned_flushes % len(measured)] if measured else None
         for mag in data.mags:
             keep = (mag.t_s > last_cut[mag.index]) & (mag.t_s <= cut)
             if not keep.any() or (self.settings.compass not in (None, mag.index)):
@@ -410,7 +416,7 @@ class Collector:
             if self._first_lag(s):  # the chunk again, with the lag it showed
                 s = aligned(self.lag_s)
             self.rejected += sum(s.rejected.values())
-            self._measure_lag(s)
+            self._measure_lag(s, own_fit=mag.index == turn)
             orientation = self._orientation(mag.index, params)
             self.reservoirs.setdefault(mag.index, SampleReservoir(self._capacity)).add(
                 s, orientation)
@@ -431,14 +437,15 @@ class Collector:
                 + len(r.global_position) + len(r.system_time) + len(r.gps_unix)
                 + len(r.record_time) + len(r.params))
 
-    def _measure_lag(self, s: Any) -> None:
+    def _measure_lag(self, s: Any, own_fit: bool = True) -> None:
         """Residual lag of a fresh, continuous chunk under the current calibration (the
-        reservoir is spread, not continuous: the lag is measured here, before it)."""
+        reservoir is spread, not continuous: the lag is measured here, before it); with no
+        calibration yet, by the chunk's own fit if ``own_fit``."""
         r = self._result(s.index)
         if self.settings.lag_s is not None or len(s) < 20:
             return
         if r is None:  # no calibration yet: the chunk's own fit, as the replay measures it
-            if self.reference is None or len(s) < LAG_CHUNK_MIN:
+            if not own_fit or self.reference is None or len(s) < LAG_CHUNK_MIN:
                 return
             try:
                 est = lag_of(s, vertical_only=not self.reference.measured)
