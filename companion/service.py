@@ -367,14 +367,16 @@ class Service:
             why = self.schedule.due(time.monotonic(), c.boot_time_s, c.reservoirs)
             if why is None:
                 continue
+            job = c.solve_job()
+            if job is None:  # nothing to solve yet: no date before the first flush (taken for
+                continue  # a solve, a restart on samples kept sat in COLLECTING for minutes)
             log.debug("solving: %s", why)
             self.schedule.started(time.monotonic(), c.boot_time_s, c.reservoirs, why)
             before = c.state
             if before in (State.COLLECTING, State.READY):
                 self.set_state(State.SOLVING)
-            job = c.solve_job()
             try:
-                cal = await asyncio.to_thread(_cpu_timed, job, self.schedule) if job else None
+                cal = await asyncio.to_thread(_cpu_timed, job, self.schedule)
             except (FitError, ParamError, np.linalg.LinAlgError) as exc:
                 log.info("solve failed, collecting on: %s", exc)  # too little data yet
                 cal = None

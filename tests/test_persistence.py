@@ -202,3 +202,45 @@ def test_the_lag_is_saved_with_the_samples_aligned_with_it(tmp_path):
     again = Collector(Settings())
     assert load_state(tmp_path, again) == 600
     assert again.lag_s == pytest.approx(0.105)
+
+
+def test_a_restart_waits_for_its_first_flush_to_solve(tmp_path, capsys):
+    """Samples kept, but no flush yet in this run: no date for the field model, nothing to
+    solve. The solve loop waits; it neither says SOLVING nor counts a solve. (It did: restarted
+    at sea at 400 Hz, the companion then sat in COLLECTING, "predicted nan°", for the minutes
+    until the schedule's next reason.)"""
+    import asyncio
+
+    from companion import service
+    from companion.link.mavlink import MavlinkLink
+    from companion.live import Collector, State
+    from companion.pipeline import Settings
+
+    good_state(tmp_path)
+
+    async def body() -> service.Service:
+        cfg = service.RunConfig(endpoint="tcp:127.0.0.1:9", solve_period_s=0.2)
+        svc = service.Service(cfg, MavlinkLink(cfg.endpoint))  # (never connected)
+        svc.collector = c = Collector(Settings())
+        assert service.load_state(tmp_path, c) == 600
+        asked, due = asyncio.Event(), svc.schedule.due
+        calls = []
+
+        def counted(*args):
+            calls.append(due(*args))
+            if len(calls) >= 5:
+                asked.set()
+            return calls[-1]
+
+        svc.schedule.due = counted
+        loop = asyncio.create_task(svc.solve_loop())
+        await asyncio.wait_for(asked.wait(), 60.0)
+        loop.cancel()
+        await asyncio.gather(loop, return_exceptions=True)
+        assert "first" in calls  # a solve was due: it had the samples for one
+        return svc
+
+    svc = asyncio.run(body())
+    assert svc.collector.state == State.COLLECTING and svc.collector.solves == 0
+    assert svc.schedule.reasons == {}  # no solve counted: the first still to come
+    assert "SOLVING" not in capsys.readouterr().out
