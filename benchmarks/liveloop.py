@@ -17,7 +17,9 @@ and the smallest arrival-minus-boot-time offset of the window: time waiting in t
 counts, since the link reads once an output period). Latency is the time from the link's
 read of that sample (its arrival stamp) to the send.
 
-What the figures are made of follows the table (:func:`fixed_rows`): the per-message path
+Where the CPU goes at 50 Hz at sea follows the table (:func:`where_it_goes`: the thread CPU
+of each event-loop callback, of the collector's calls and of the worker threads). What the
+figures are made of follows that (:func:`fixed_rows`): the per-message path
 warm, and the floor at 50 Hz — what a Python reader that does nothing but read the socket
 once an output period (and cut the bytes into messages) pays on this machine.
 
@@ -87,8 +89,14 @@ class TimedService(service.Service):
     sends: list[tuple[float, float]]  # (monotonic send time, wall send time - boot time s)
     offset_s = math.inf  # the smallest arrival - boot time of compass 1's samples
 
+    parts: collections.Counter[str] | None = None  # thread CPU s by part (where_it_goes)
+
     async def consume(self) -> None:
         self.latencies_s, self.sends, self._arrival = [], [], {}
+        if self.parts is not None:
+            c = self.collector
+            c.take, c.heading = (_cpu_of(self.parts, "take", c.take),
+                                 _cpu_of(self.parts, "heading", c.heading))
         take = self.collector.take
 
         def timed(msg):  # the arrival of each compass's latest sample
@@ -118,7 +126,11 @@ class TimedService(service.Service):
         await super().consume()
 
     def publish(self, h, now=None) -> None:
+        t0 = time.thread_time()
         super().publish(h, now)
+        if self.parts is not None:
+            self.parts["publish"] += time.thread_time() - t0
+            self.parts["publish#"] += 1
         if h.index == 1:
             sent = time.time()
             self.latencies_s.append(sent - self._arrival[1])
@@ -161,8 +173,8 @@ async def warm_state(state_dir: Path, rate_hz: float, sim_s: float = 900.0,
 
 
 async def measure(rate_hz: float, seconds: float, warmup_s: float = 5.0,
-                  state_dir: Path | None = None, page=None, udp: bool = False
-                  ) -> dict[str, float]:
+                  state_dir: Path | None = None, page=None, udp: bool = False,
+                  parts: collections.Counter[str] | None = None) -> dict[str, float]:
     """At real time; from the samples in ``state_dir`` (a companion at sea a while), else
     from nothing (the first minute: solves come often while every sample is new). ``page``:
     None, or a function called with the live page's URL once it is served (a browser to open
@@ -171,15 +183,17 @@ async def measure(rate_hz: float, seconds: float, warmup_s: float = 5.0,
     sim = start_sim(port, rate_hz, udp=udp)
     try:
         return await measured(f"{'udpin' if udp else 'tcp'}:127.0.0.1:{port}", rate_hz,
-                              seconds, warmup_s, state_dir, page)
+                              seconds, warmup_s, state_dir, page, parts)
     finally:
         sim.terminate()
         sim.wait(10)
 
 
 async def measured(endpoint: str, rate_hz: float, seconds: float, warmup_s: float = 5.0,
-                   state_dir: Path | None = None, page=None) -> dict[str, float]:
-    """The figures of the service against the vehicle on ``endpoint`` (see :func:`measure`)."""
+                   state_dir: Path | None = None, page=None,
+                   parts: collections.Counter[str] | None = None) -> dict[str, float]:
+    """The figures of the service against the vehicle on ``endpoint`` (see :func:`measure`);
+    ``parts``: filled with the window's CPU by part (:func:`where_it_goes`)."""
     cfg = service.RunConfig(endpoint=endpoint, rate_hz=rate_hz, nvf_hz=NVF_HZ)
     async with service.MavlinkLink(cfg.endpoint) as link:
         svc = TimedService(cfg, link)
@@ -194,6 +208,7 @@ async def measured(endpoint: str, rate_hz: float, seconds: float, warmup_s: floa
                     "127.0.0.1:0", token="bench", endpoint=cfg.endpoint,
                     collector=svc.collector, link=link, push=svc.do_push))
                 await asyncio.to_thread(page, svc.web.url)
+            svc.parts = parts  # (the consumer times its calls from its start: kept from the window)
             task = asyncio.create_task(svc.consume())
             solver = asyncio.create_task(svc.solve_loop())
             await asyncio.sleep(warmup_s)
@@ -203,20 +218,29 @@ async def measured(endpoint: str, rate_hz: float, seconds: float, warmup_s: floa
             svc.latencies_s.clear()
             svc.sends.clear()
             svc.offset_s = math.inf
-            await asyncio.sleep(seconds)
+            main0 = time.thread_time()
+            if parts is not None:
+                parts.clear()
+            with _cpu_by_callback(parts) if parts is not None else contextlib.nullcontext():
+                await asyncio.sleep(seconds)
             cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+            if parts is not None:
+                window = {**parts, "main thread": time.thread_time() - main0, "all threads": cpu}
             n = link.stats.messages_received - n0  # (those not decoded too: decode_only)
             lat = np.array(svc.latencies_s)
             sends = np.array(svc.sends)
             task.cancel()
             solver.cancel()
             await asyncio.gather(task, solver, return_exceptions=True)
+            if parts is not None:
+                parts.clear()
+                parts.update(window)
     return {"rate_hz": rate_hz, "messages_per_s": n / wall, "cpu_us_per_message": 1e6 * cpu / n,
             "cpu_percent": 100 * cpu / wall, "latency_median_us": 1e6 * float(np.median(lat)),
             "latency_p99_us": 1e6 * float(np.percentile(lat, 99)),
             "gap_max_s": float(np.diff(sends[:, 0]).max()),
             "stale_max_s": float(sends[:, 1].max() - svc.offset_s),
-            "solves": svc.collector.solves - solves0,
+            "solves": svc.collector.solves - solves0, "wall_s": wall,
             "state": svc.collector.state.value if svc.collector else State.COLLECTING.value}
 
 
@@ -263,6 +287,96 @@ async def main():  # waves, compass 1 disturbed, armed, circling
 
 asyncio.run(main())
 """
+
+
+def _cpu_of(parts: collections.Counter[str], name: str, fn):
+    """``fn``, its thread CPU and calls added to ``parts`` under ``name``."""
+    def timed(*args):
+        t0 = time.thread_time()
+        try:
+            return fn(*args)
+        finally:
+            parts[name] += time.thread_time() - t0
+            parts[name + "#"] += 1
+    return timed
+
+
+@contextlib.contextmanager
+def _cpu_by_callback(parts: collections.Counter[str]):
+    """While on: the thread CPU of every event-loop callback (asyncio's ``Handle._run``,
+    wrapped) added to ``parts`` by what it runs — a task's coroutine, or the callback."""
+    from asyncio import events
+
+    run = events.Handle._run
+
+    def timed(handle) -> None:
+        cb = handle._callback  # (before it runs: a reader's handle is emptied when removed)
+        task = getattr(cb, "__self__", None)
+        name = getattr(task.get_coro(), "__qualname__", "?") if hasattr(task, "get_coro") \
+            else getattr(cb, "__qualname__", "?")
+        t0 = time.thread_time()
+        try:
+            run(handle)
+        finally:
+            parts["cb " + name] += time.thread_time() - t0
+            parts["cb " + name + "#"] += 1
+
+    events.Handle._run = timed
+    try:
+        yield
+    finally:
+        events.Handle._run = run
+
+
+# what each part of where_it_goes() is (in this order), from the callbacks' names
+_PARTS = (
+    ("the socket read (recv, framing, dispatch)", ("cb _SelectorSocketTransport._read_ready",)),
+    ("the collector taking each message (Collector.take)", ("take",)),
+    ("headings made (Collector.heading)", ("heading",)),
+    ("headings published (5 NAMED_VALUE_FLOAT a compass packed)", ("publish",)),
+    ("the rest of the consumer task (its loop, the inbox)", ("cb TimedService.consume",)),
+    ("sending (the socket write)", ("cb MavlinkLink._flush_outbox",)),
+    ("the read resumed once a period (pacing)", ("cb Transport._let_read",)),
+    ("the link's other tasks (heartbeat, watchdog) and the solve loop's wake-ups",
+     ("cb MavlinkLink._heartbeat_loop", "cb MavlinkLink._watch_silence",
+      "cb Service.solve_loop")),
+)
+
+
+def where_it_goes(rate_hz: float = 50.0, seconds: float = 60.0) -> list[str]:
+    """The at-sea figure taken apart: the CPU of each part of the live loop (thread CPU of
+    the event loop's callbacks, of the collector's calls, of the worker threads), the
+    companion restarted on 15 minutes of samples as in the table. Timing every take costs
+    some 1 µs of CPU a message itself: the total is a little over the table's."""
+    import tempfile
+
+    parts: collections.Counter[str] = collections.Counter()
+    with tempfile.TemporaryDirectory() as d:
+        asyncio.run(warm_state(Path(d), rate_hz))
+        r = asyncio.run(measure(rate_hz, seconds, warmup_s=AT_SEA_WARMUP_S, state_dir=Path(d),
+                                parts=parts))
+    wall, n = r["wall_s"], r["messages_per_s"] * r["wall_s"]
+    callbacks = sum(v for k, v in parts.items() if k.startswith("cb ") and not k.endswith("#"))
+    rows = [(name, sum(parts[k] for k in keys), sum(parts[k + "#"] for k in keys))
+            for name, keys in _PARTS]
+    consume = parts["cb TimedService.consume"]  # (take, heading and publish run inside it)
+    rows[4] = (rows[4][0], consume - parts["take"] - parts["heading"] - parts["publish"],
+               rows[4][2])
+    named = sum(parts[k] for _, keys in _PARTS for k in keys if k.startswith("cb "))
+    rows += [("other callbacks", callbacks - named, 0),
+             ("the event loop itself (waiting, timers; between the callbacks)",
+              parts["main thread"] - callbacks, 0),
+             ("worker threads (flushes, solves)", parts["all threads"] - parts["main thread"], 0),
+             ("all", parts["all threads"], 0)]
+    out = [f"Where the CPU goes at {rate_hz:g} Hz at sea ({r['messages_per_s']:.0f} messages "
+           f"a second, {seconds:g} s window, {r['solves']:.0f} solves in it; "
+           "`where_it_goes()`):", "",
+           "| part | CPU ms a second | µs a message | calls a second | µs a call |",
+           "|---|---:|---:|---:|---:|"]
+    for name, cpu_s, calls in rows:
+        rate = f"{calls / wall:.1f} | {1e6 * cpu_s / calls:.0f}" if calls else "— | —"
+        out.append(f"| {name} | {1e3 * cpu_s / wall:.2f} | {1e6 * cpu_s / n:.1f} | {rate} |")
+    return out
 
 
 def fixed_costs() -> dict[str, float]:
@@ -553,7 +667,7 @@ def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100
     for rate in (50.0, 400.0) if udp else ():
         results.append((f"{rate:.0f}, from nothing, UDP (a datagram a message)",
                         asyncio.run(measure(rate, seconds, udp=True))))
-    rows = table(results) + ["", *fixed_rows()]
+    rows = table(results) + ["", *where_it_goes(50.0, seconds), "", *fixed_rows()]
     print("\n".join(rows), flush=True)
     if beside_sitl:
         rows += ["", *sitl_rows(seconds)]
