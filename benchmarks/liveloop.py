@@ -330,13 +330,13 @@ def _cpu_by_callback(parts: collections.Counter[str]):
 
 # what each part of where_it_goes() is (in this order), from the callbacks' names
 _PARTS = (
-    ("the socket read (recv, framing, dispatch)", ("cb _SelectorSocketTransport._read_ready",)),
+    ("the socket read, by the period's timer (recv, framing, dispatch)",
+     ("cb Transport._let_read", "cb _FdTransport._on_readable")),
     ("the collector taking each message (Collector.take)", ("take",)),
     ("headings made (Collector.heading)", ("heading",)),
     ("headings published (5 NAMED_VALUE_FLOAT a compass packed)", ("publish",)),
     ("the rest of the consumer task (its loop, the inbox)", ("cb TimedService.consume",)),
     ("sending (the socket write)", ("cb MavlinkLink._flush_outbox",)),
-    ("the read resumed once a period (pacing)", ("cb Transport._let_read",)),
     ("the link's other tasks (heartbeat, watchdog) and the solve loop's wake-ups",
      ("cb MavlinkLink._heartbeat_loop", "cb MavlinkLink._watch_silence",
       "cb Service.solve_loop")),
@@ -469,11 +469,11 @@ def wakeup_costs(period_s: float, n: int = 100) -> dict[str, float]:
 
 
 async def floor_cost(rate_hz: float, seconds: float, frame: bool) -> float:
-    """CPU µs a message of the least a Python reader of the stream can do at real time: an
-    asyncio protocol on the simulator's TCP socket (RAW_IMU, SCALED_IMU2 and ATTITUDE at
-    ``rate_hz``), reading once an output period (the reading paused between, as the link's
-    pacing does) and dropping the bytes, or (``frame``) cutting them into the messages the
-    companion's framer decodes; nothing else."""
+    """CPU µs a message of the least a Python reader of the stream can do at real time: the
+    simulator's TCP socket (RAW_IMU, SCALED_IMU2 and ATTITUDE at ``rate_hz``) read once an
+    output period by a timer of the event loop (no reader registered between, as the link's
+    pacing does), the bytes dropped, or (``frame``) cut into the messages the companion's
+    framer decodes; nothing else."""
     from companion.link.framing import Framer
     from companion.link.mavlink import mavlink
 
@@ -483,31 +483,36 @@ async def floor_cost(rate_hz: float, seconds: float, frame: bool) -> float:
         loop = asyncio.get_running_loop()
         framer = Framer(lambda _: [], collections.Counter())
         frames, kept = [0], []  # (reading only: the bytes kept, their frames counted after)
+        sock = socket.create_connection(("127.0.0.1", port), timeout=10.0)
+        mav = mavlink.MAVLink(None, 255, 190)
+        for msgid in (mavlink.MAVLINK_MSG_ID_RAW_IMU, mavlink.MAVLINK_MSG_ID_SCALED_IMU2,
+                      mavlink.MAVLINK_MSG_ID_ATTITUDE):
+            sock.sendall(mav.command_long_encode(
+                1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msgid, 1e6 / rate_hz, 0, 0, 0, 0,
+                0).pack(mav))
+        sock.setblocking(False)
 
-        class Reader(asyncio.Protocol):
-            def connection_made(self, transport) -> None:
-                self.transport = transport
-
-            def data_received(self, data: bytes) -> None:
+        def read() -> None:
+            while True:
+                try:
+                    data = sock.recv(1 << 16)
+                except BlockingIOError:
+                    break
                 if frame:
                     frames[0] += len(framer.feed(data))
                 else:
                     kept.append(data)
-                self.transport.pause_reading()
-                loop.call_later(1.0 / NVF_HZ, self.transport.resume_reading)
+                if len(data) < 1 << 16:
+                    break
+            reading[0] = loop.call_later(1.0 / NVF_HZ, read)
 
-        transport, _ = await loop.create_connection(Reader, "127.0.0.1", port)
-        mav = mavlink.MAVLink(None, 255, 190)
-        for msgid in (mavlink.MAVLINK_MSG_ID_RAW_IMU, mavlink.MAVLINK_MSG_ID_SCALED_IMU2,
-                      mavlink.MAVLINK_MSG_ID_ATTITUDE):
-            transport.write(mav.command_long_encode(
-                1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msgid, 1e6 / rate_hz, 0, 0, 0, 0,
-                0).pack(mav))
+        reading = [loop.call_later(1.0 / NVF_HZ, read)]
         await asyncio.sleep(5.0)
         cpu0, n0, k0 = time.process_time(), frames[0], len(kept)
         await asyncio.sleep(seconds)
         cpu, n, k = time.process_time() - cpu0, frames[0] - n0, len(kept)
-        transport.close()
+        reading[0].cancel()
+        sock.close()
         if not frame:
             framer.feed(b"".join(kept[:k0]))  # (up to the window: a frame cut there)
             n = len(framer.feed(b"".join(kept[k0:k])))
@@ -532,8 +537,8 @@ def fixed_rows(rate_hz: float = 50.0, seconds: float = 20.0) -> list[str]:
             f"The floor at {rate_hz:g} Hz (what any Python reader of the stream pays here, once "
             f"an output period, {1e3 / NVF_HZ:.0f} ms): a wake-up after sleeping that long costs "
             f"{w['kernel_us']:.0f} µs of CPU in the kernel alone and {w['asyncio_us']:.0f} µs as "
-            f"an asyncio task (its code is out of the caches by then); an asyncio protocol that "
-            f"only reads the simulator's socket then costs {read_us:.1f} µs a message, "
+            f"an asyncio task (its code is out of the caches by then); a timer of the event loop "
+            f"that only reads the simulator's socket then costs {read_us:.1f} µs a message, "
             f"{frame_us:.1f} µs if it also cuts the bytes into messages ({seconds:g} s each)."]
 
 

@@ -428,9 +428,10 @@ async def collect_raw_imu(link: MavlinkLink, got: list[int]) -> None:
 
 def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
     """MavlinkLink.pace over a real TCP socket: a vehicle sending a RAW_IMU every 10 ms is
-    read at most once a period (the bytes wait in the socket), every message still arrives in
-    order; a reply awaited (a subscription open) reads as the bytes come; link.sleep ends
-    with a read, half a period early at most."""
+    read at most once a period (the bytes wait in the socket), by the period's timer itself
+    (the socket not watched in between), every message still arrives in order; a reply
+    awaited (a subscription open) reads as the bytes come; link.sleep ends with a read, half a
+    period early at most."""
     pace_s, window_s = 0.1, 1.5
     sent: list[int] = []
 
@@ -468,9 +469,13 @@ def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
 
             task = asyncio.create_task(collect_raw_imu(link, got))
             await asyncio.sleep(0.5)
+            watched = []  # the socket given to the event loop to watch, in the window
+            resume = transport._resume_reading
+            transport._resume_reading = lambda: (watched.append(1), resume())
             t0, n0 = time.monotonic(), len(reads)
             await asyncio.sleep(window_s)
             elapsed_s, paced_reads = time.monotonic() - t0, len(reads) - n0
+            transport._resume_reading = resume
             t_sleep = time.monotonic()
             await link.sleep(0.35)
             slept_s = time.monotonic() - t_sleep
@@ -480,6 +485,7 @@ def test_paced_reads_wake_once_a_period_and_lose_nothing() -> None:
         assert unpaced_reads >= 2 * unpaced_s / pace_s, (unpaced_reads, unpaced_s)
         assert paced_reads <= elapsed_s / pace_s + 2, (paced_reads, elapsed_s)
         assert paced_reads < 0.5 * (elapsed_s / 0.01)  # far fewer than the vehicle's writes
+        assert paced_reads >= 5 and not watched, (paced_reads, len(watched))  # the timer read
         assert got == list(range(got[0], got[0] + len(got)))  # in order, none lost
         assert len(got) >= chunks - 0.6 / 0.01 - 50, (len(got), chunks)
         assert 0.35 - 0.5 * pace_s - 0.01 <= slept_s <= 0.35 + 1.5 * pace_s + 1.0, slept_s

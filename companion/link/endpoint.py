@@ -9,9 +9,9 @@ write them, and the asyncio byte transports behind them.
                                 optional)
 ==============================  ==============================================================
 
-A transport moves bytes and nothing else: it never blocks the event loop (TCP through an
-asyncio protocol, UDP sockets and the serial port through ``O_NONBLOCK`` + ``loop.add_reader``)
-and reports the end of the connection by raising :class:`TransportClosed` from
+A transport moves bytes and nothing else: it never blocks the event loop (a non-blocking
+socket or tty of its own, read by ``loop.add_reader``'s callback or, paced, by its period's
+timer) and reports the end of the connection by raising :class:`TransportClosed` from
 :meth:`Transport.recv`.
 """
 
@@ -41,7 +41,7 @@ _RECV_BYTES = 65536  # one TCP read at most (a MAVLink frame is at most 280 byte
 _SERIAL_READ_BYTES = 4096
 _UDP_RCVBUF_BYTES = 4 << 20  # asked for; the kernel caps it at net.core.rmem_max
 _UDP_DATAGRAM_COST_BYTES = 1024  # of the receive buffer, a short datagram held
-_MAX_OUTBOX_BYTES = 1 << 18  # serial: drop writes beyond this unsent backlog
+_MAX_OUTBOX_BYTES = 1 << 18  # TCP, serial: drop writes beyond this unsent backlog
 
 
 class EndpointError(ValueError):
@@ -186,7 +186,9 @@ class Transport:
         :attr:`max_pace_s` in equal parts of at most that). Between two reads what arrives
         waits in the kernel's buffer, and the process is woken once a period instead of once
         a chunk: on this machine a wake-up costs some 100 µs of CPU, ten messages' worth.
-        With :meth:`deliver_to` only."""
+        With :meth:`deliver_to` only: the period's timer then reads what waits itself, no
+        reader registered in between (no second wake-up, and no poll of the descriptor, for
+        the read)."""
         if period_s <= 0 or self.max_pace_s <= 0:
             self._pace_s = 0.0
         else:
@@ -207,8 +209,13 @@ class Transport:
     def _let_read(self) -> None:
         self._held = None
         self._next_read_s = asyncio.get_running_loop().time() + self._pace_s
-        if not self.closed:
-            self._resume_reading()
+        if self._pace_s > 0 and self._inbox.sink is not None and not self.closed:
+            self._read_waiting()  # all of it: drained, the next read is timed (_drained)
+        if self._held is None and not self.closed:
+            self._resume_reading()  # as the bytes come (unpaced, or more than a read took)
+
+    def _read_waiting(self) -> None:
+        """Read what waits now, as the reader callback does when the descriptor is ready."""
 
     def _pause_reading(self) -> None:
         pass
@@ -263,74 +270,138 @@ class Transport:
         self._inbox.close(TransportClosed(reason))
 
 
-class _TcpProtocol(asyncio.BufferedProtocol):
-    """Read into one buffer of our own (``recv_into``): asyncio's plain protocol allocates
-    256 KiB per read, which costs some 40 µs a read on this machine, whatever arrived."""
+class _FdTransport(Transport):
+    """A non-blocking descriptor of our own (a TCP socket's, a tty), driven by the event
+    loop's reader and writer callbacks: one read of at most ``_read_bytes`` a callback, what
+    could not be written at once sent as the descriptor takes it (up to ``_MAX_OUTBOX_BYTES``
+    waiting, dropped beyond: a peer that stopped reading)."""
 
-    def __init__(self, inbox: _Inbox) -> None:
-        self.inbox = inbox
-        self.transport: asyncio.Transport | None = None
-        self.paused = False
-        self._buffer = memoryview(bytearray(_RECV_BYTES))
-        self.drained: Callable[[], None] | None = None  # Transport._drained
+    _read_bytes = _SERIAL_READ_BYTES
 
-    def get_buffer(self, sizehint: int) -> memoryview:
-        return self._buffer
-
-    def buffer_updated(self, nbytes: int) -> None:
-        self.data_received(bytes(self._buffer[:nbytes]))
-        if nbytes < len(self._buffer) and self.drained is not None:
-            self.drained()
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
-
-    def data_received(self, data: bytes) -> None:
-        self.inbox.put(data)
-        if self.inbox.size > _MAX_INBOX_BYTES and self.transport is not None and not self.paused:
-            self.transport.pause_reading()  # TCP flow control: the sender waits
-            self.paused = True
-
-    def eof_received(self) -> bool:
-        self.inbox.close(TransportClosed("connection closed by the peer (EOF)"))
-        return False
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self.inbox.close(TransportClosed(f"connection lost: {exc}") if exc else None)
-
-
-class TcpTransport(Transport):
-    max_pace_s = math.inf  # the sender waits while the socket is full (TCP flow control)
-
-    def __init__(self, endpoint: Endpoint, transport: asyncio.Transport,
-                 protocol: _TcpProtocol) -> None:
+    def __init__(self, endpoint: Endpoint, fd: int, loop: asyncio.AbstractEventLoop) -> None:
         super().__init__(endpoint)
-        self._transport = transport
-        self._protocol = protocol
-        self._inbox = protocol.inbox
-        protocol.drained = self._drained
-
-    def _after_recv(self) -> None:
-        if self._protocol.paused:
-            self._protocol.paused = False
-            self._transport.resume_reading()
+        self._fd = fd
+        self._loop = loop
+        self._outbox = bytearray()
+        self._writing = False
+        loop.add_reader(fd, self._on_readable)
 
     def _pause_reading(self) -> None:
-        self._transport.pause_reading()
+        if self._fd >= 0:
+            self._loop.remove_reader(self._fd)
 
     def _resume_reading(self) -> None:
-        if not self._protocol.paused:  # (not while the inbox is over its bound)
-            self._transport.resume_reading()
+        if self._fd >= 0:
+            self._loop.add_reader(self._fd, self._on_readable)
+
+    def _read_waiting(self) -> None:
+        self._on_readable()
+
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self._fd, self._read_bytes)
+        except (BlockingIOError, InterruptedError):
+            self._drained()
+            return
+        except OSError as exc:  # a reset connection; EIO when a USB adapter is unplugged
+            self._fail(self._lost(exc))
+            return
+        if not data:
+            self._fail(self._ended())
+            return
+        self._received(data)
+        if len(data) < self._read_bytes:
+            self._drained()
+
+    def _received(self, data: bytes) -> None:
+        if self._inbox.size > _MAX_INBOX_BYTES:
+            self._inbox.dropped_bytes += len(data)
+        else:
+            self._inbox.put(data)
+
+    def _lost(self, exc: OSError) -> TransportClosed:
+        raise NotImplementedError  # why the connection ended on ``exc``
+
+    def _ended(self) -> TransportClosed:
+        raise NotImplementedError  # why it ended on an end of file
 
     def write(self, data: bytes) -> None:
-        if self.closed or self._transport.is_closing():
-            raise TransportClosed("connection closed")
-        self._transport.write(data)
+        if self.closed:
+            raise TransportClosed(f"{self.endpoint} is closed")
+        if len(self._outbox) + len(data) > _MAX_OUTBOX_BYTES:
+            log.warning("%s: output backlog full, dropping %d bytes", self.endpoint, len(data))
+            return
+        self._outbox += data
+        self._flush()
+
+    def _flush(self) -> None:
+        try:
+            while self._outbox:
+                n = os.write(self._fd, self._outbox)
+                del self._outbox[:n]
+        except BlockingIOError:
+            pass
+        except OSError as exc:  # EPIPE, ECONNRESET, EIO
+            self._fail(self._lost(exc))
+            return
+        if self._outbox and not self._writing:
+            self._loop.add_writer(self._fd, self._flush)
+            self._writing = True
+        elif not self._outbox and self._writing:
+            self._loop.remove_writer(self._fd)
+            self._writing = False
+
+    def _fail(self, exc: BaseException) -> None:
+        self._inbox.close(exc)
+        self._release()
+
+    def _release(self) -> None:
+        if self._fd >= 0:
+            self._loop.remove_reader(self._fd)
+            if self._writing:
+                self._loop.remove_writer(self._fd)
+            os.close(self._fd)
+            self._fd = -1
 
     def close(self) -> None:
         super().close()
-        self._transport.abort()
+        self._release()
+
+
+class TcpTransport(_FdTransport):
+    """A connected TCP socket's descriptor (``socket.detach``: ours to read, write and
+    close). A read takes up to 64 KiB into one new bytes (asyncio's protocol allocates 256 KiB
+    a read, some 40 µs here); beyond ``_MAX_INBOX_BYTES`` unread (no consumer of
+    :meth:`deliver_to`) reading stops and the sender waits (TCP flow control)."""
+
+    max_pace_s = math.inf  # the sender waits while the socket is full (TCP flow control)
+    _read_bytes = _RECV_BYTES
+
+    def __init__(self, endpoint: Endpoint, sock: socket.socket,
+                 loop: asyncio.AbstractEventLoop) -> None:
+        self._held_back = False  # the inbox over its bound: reading stopped until recv
+        super().__init__(endpoint, sock.detach(), loop)
+
+    def _received(self, data: bytes) -> None:
+        self._inbox.put(data)
+        if self._inbox.size > _MAX_INBOX_BYTES and not self._held_back:
+            self._held_back = True
+            self._pause_reading()
+
+    def _after_recv(self) -> None:
+        if self._held_back:
+            self._held_back = False
+            self._resume_reading()
+
+    def _resume_reading(self) -> None:
+        if not self._held_back:
+            super()._resume_reading()
+
+    def _lost(self, exc: OSError) -> TransportClosed:
+        return TransportClosed(f"connection lost: {exc}")
+
+    def _ended(self) -> TransportClosed:
+        return TransportClosed("connection closed by the peer (EOF)")
 
 
 class UdpTransport(Transport):
@@ -379,6 +450,9 @@ class UdpTransport(Transport):
     def _resume_reading(self) -> None:
         if self._sock.fileno() >= 0:
             self._loop.add_reader(self._sock.fileno(), self._on_readable)
+
+    def _read_waiting(self) -> None:
+        self._on_readable()
 
     def _on_readable(self) -> None:
         chunks: list[bytes] = []
@@ -438,86 +512,20 @@ class UdpTransport(Transport):
             self._sock.close()
 
 
-class SerialTransport(Transport):
-    """A tty in raw mode, non-blocking, driven by the event loop's reader/writer callbacks."""
+class SerialTransport(_FdTransport):
+    """A tty in raw mode (:func:`_open_serial_fd`); beyond ``_MAX_INBOX_BYTES`` unread,
+    what comes is dropped (a serial line has no flow control here)."""
 
     def __init__(self, endpoint: Endpoint, fd: int, loop: asyncio.AbstractEventLoop) -> None:
-        super().__init__(endpoint)
-        self._fd = fd
-        self._loop = loop
-        self._outbox = bytearray()
-        self._writing = False
+        super().__init__(endpoint, fd, loop)
         # the tty's input buffer is 4 KiB: at most 2 KiB of the line's bytes held back
         self.max_pace_s = 2048 * 10 / (endpoint.baud or DEFAULT_BAUD)
-        loop.add_reader(fd, self._on_readable)
 
-    def _pause_reading(self) -> None:
-        if self._fd >= 0:
-            self._loop.remove_reader(self._fd)
+    def _lost(self, exc: OSError) -> TransportClosed:
+        return TransportClosed(f"{self.endpoint.device}: {exc.strerror}")
 
-    def _resume_reading(self) -> None:
-        if self._fd >= 0:
-            self._loop.add_reader(self._fd, self._on_readable)
-
-    def _on_readable(self) -> None:
-        try:
-            data = os.read(self._fd, _SERIAL_READ_BYTES)
-        except BlockingIOError:
-            return
-        except OSError as exc:  # EIO when a USB adapter is unplugged
-            self._fail(TransportClosed(f"{self.endpoint.device}: {exc.strerror}"))
-            return
-        if not data:
-            self._fail(TransportClosed(f"{self.endpoint.device}: end of file"))
-        elif self._inbox.size > _MAX_INBOX_BYTES:
-            self._inbox.dropped_bytes += len(data)
-        else:
-            self._inbox.put(data)
-            if len(data) < _SERIAL_READ_BYTES:
-                self._drained()
-
-    def write(self, data: bytes) -> None:
-        if self.closed:
-            raise TransportClosed(f"{self.endpoint.device} is closed")
-        if len(self._outbox) + len(data) > _MAX_OUTBOX_BYTES:
-            log.warning("%s: output backlog full, dropping %d bytes", self.endpoint.device,
-                        len(data))
-            return
-        self._outbox += data
-        self._flush()
-
-    def _flush(self) -> None:
-        try:
-            while self._outbox:
-                n = os.write(self._fd, self._outbox)
-                del self._outbox[:n]
-        except BlockingIOError:
-            pass
-        except OSError as exc:
-            self._fail(TransportClosed(f"{self.endpoint.device}: {exc.strerror}"))
-            return
-        if self._outbox and not self._writing:
-            self._loop.add_writer(self._fd, self._flush)
-            self._writing = True
-        elif not self._outbox and self._writing:
-            self._loop.remove_writer(self._fd)
-            self._writing = False
-
-    def _fail(self, exc: BaseException) -> None:
-        self._inbox.close(exc)
-        self._release()
-
-    def _release(self) -> None:
-        if self._fd >= 0:
-            self._loop.remove_reader(self._fd)
-            if self._writing:
-                self._loop.remove_writer(self._fd)
-            os.close(self._fd)
-            self._fd = -1
-
-    def close(self) -> None:
-        super().close()
-        self._release()
+    def _ended(self) -> TransportClosed:
+        return TransportClosed(f"{self.endpoint.device}: end of file")
 
 
 def _open_serial_fd(device: str, baud: int) -> int:
@@ -553,11 +561,9 @@ async def open_transport(endpoint: Endpoint, *, connect_timeout_s: float = 5.0) 
     ``TimeoutError``) when it cannot."""
     loop = asyncio.get_running_loop()
     if endpoint.kind == "tcp":
-        inbox = _Inbox()
         async with asyncio.timeout(connect_timeout_s):
-            transport, protocol = await loop.create_connection(
-                lambda: _TcpProtocol(inbox), endpoint.host, endpoint.port)
-        return TcpTransport(endpoint, transport, protocol)
+            return TcpTransport(endpoint, await _connect_tcp(endpoint.host, endpoint.port),
+                                loop)
     if endpoint.kind in ("udpin", "udpout"):
         listen = endpoint.kind == "udpin"
         family, _, _, _, addr = (await loop.getaddrinfo(
@@ -575,3 +581,26 @@ async def open_transport(endpoint: Endpoint, *, connect_timeout_s: float = 5.0) 
         return UdpTransport(endpoint, sock, loop)
     fd = _open_serial_fd(endpoint.device, endpoint.baud)
     return SerialTransport(endpoint, fd, loop)
+
+
+async def _connect_tcp(host: str, port: int) -> socket.socket:
+    """A non-blocking TCP socket connected to the first of ``host``'s addresses that answers
+    (Nagle off, as asyncio sets it: a frame goes when written); the last one's error if none
+    does."""
+    loop = asyncio.get_running_loop()
+    error: OSError | None = None
+    for family, kind, proto, _, addr in await loop.getaddrinfo(host, port,
+                                                               type=socket.SOCK_STREAM):
+        sock = socket.socket(family, kind, proto)
+        try:
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            await loop.sock_connect(sock, addr)
+            return sock
+        except OSError as exc:
+            sock.close()
+            error = exc
+        except BaseException:
+            sock.close()
+            raise
+    raise error or OSError(errno.EADDRNOTAVAIL, f"no address for {host}")
