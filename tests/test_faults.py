@@ -255,12 +255,7 @@ async def connect_when_listening(url: str, timeout_s: float = 15.0) -> MavlinkLi
             await asyncio.sleep(0.1)
 
 
-@pytest.mark.parametrize("kind", [
-    pytest.param("tcp", marks=pytest.mark.xfail(strict=False, reason=(
-        "flaky in the full suite (passes alone in 11 s): after a few dozen outages the built-in "
-        "simulator at times stops serving the reconnected TCP client for over 10 s "
-        "(sitl/server.py outage handling, not yet found)"))),
-    "udp"])
+@pytest.mark.parametrize("kind", ["tcp", "udp"])
 def test_100_disconnect_cycles_leave_memory_tasks_and_fds_flat(
         kind: str, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """``companion sitl --disconnect-every-s`` takes the link down over and over; after each
