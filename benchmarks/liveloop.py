@@ -343,11 +343,13 @@ _PARTS = (
 )
 
 
-def where_it_goes(rate_hz: float = 50.0, seconds: float = 60.0) -> list[str]:
+def where_it_goes(rate_hz: float = 50.0, seconds: float = 60.0,
+                  us_a_message: dict[str, float] | None = None) -> list[str]:
     """The at-sea figure taken apart: the CPU of each part of the live loop (thread CPU of
     the event loop's callbacks, of the collector's calls, of the worker threads), the
     companion restarted on 15 minutes of samples as in the table. Timing every take costs
-    some 1 µs of CPU a message itself: the total is a little over the table's."""
+    some 1 µs of CPU a message itself: the total is a little over the table's.
+    ``us_a_message``: filled with each part's µs a message, by the part's name."""
     import tempfile
 
     parts: collections.Counter[str] = collections.Counter()
@@ -376,6 +378,8 @@ def where_it_goes(rate_hz: float = 50.0, seconds: float = 60.0) -> list[str]:
     for name, cpu_s, calls in rows:
         rate = f"{calls / wall:.1f} | {1e6 * cpu_s / calls:.0f}" if calls else "— | —"
         out.append(f"| {name} | {1e3 * cpu_s / wall:.2f} | {1e6 * cpu_s / n:.1f} | {rate} |")
+        if us_a_message is not None:
+            us_a_message[name] = 1e6 * cpu_s / n
     return out
 
 
@@ -522,11 +526,16 @@ async def floor_cost(rate_hz: float, seconds: float, frame: bool) -> float:
     return 1e6 * cpu / max(n, 1)
 
 
-def fixed_rows(rate_hz: float = 50.0, seconds: float = 20.0) -> list[str]:
+def fixed_rows(rate_hz: float = 50.0, seconds: float = 20.0,
+               floor: dict[str, float] | None = None) -> list[str]:
+    """What the figures are made of, and the floor (``floor``: filled with its µs a message,
+    reading only and with framing)."""
     f = fixed_costs()
     w = wakeup_costs(1.0 / NVF_HZ)
     read_us, frame_us = (asyncio.run(floor_cost(rate_hz, seconds, frame))
                          for frame in (False, True))
+    if floor is not None:
+        floor.update(read_us=read_us, frame_us=frame_us)
     return [f"Made of (this machine, now, load average {f['load']:.1f} on {os.cpu_count()} "
             f"cores): a blocking wake-up of the event loop {f['wakeup_us']:.0f} µs of CPU; the "
             f"per-message path warm (framing, dispatch, the collector) {f['message_us']:.1f} µs "
@@ -540,6 +549,24 @@ def fixed_rows(rate_hz: float = 50.0, seconds: float = 20.0) -> list[str]:
             f"an asyncio task (its code is out of the caches by then); a timer of the event loop "
             f"that only reads the simulator's socket then costs {read_us:.1f} µs a message, "
             f"{frame_us:.1f} µs if it also cuts the bytes into messages ({seconds:g} s each)."]
+
+
+GOAL_US = 20.0  # issue 16: CPU a message at 50 and 400 Hz, solves included
+
+
+def budget_line(parts: dict[str, float], floor: dict[str, float]) -> str:
+    """At 50 Hz, the least a Python live loop here pays against the goal: the floor with
+    framing, the collector's take and the alignment and solves in the worker threads (from
+    :func:`where_it_goes` and :func:`fixed_rows` of the same run)."""
+    take = parts["the collector taking each message (Collector.take)"]
+    workers = parts["worker threads (flushes, solves)"]
+    least = floor["frame_us"] + take + workers
+    return (f"The goal at 50 Hz ({GOAL_US:g} µs a message) against the floor with framing "
+            f"({floor['frame_us']:.1f} µs a message) and the two parts a live loop cannot skip, "
+            f"as they cost in this run: the collector's take {take:.1f} and the alignment (and "
+            f"solves) in worker threads {workers:.1f}: {least:.1f} µs a message before any "
+            "heading is made or published, any message counted or dispatched by the link, or "
+            f"any other turn of the event loop ({parts['all']:.1f} in all in the breakdown).")
 
 
 def table(results: list[tuple[str, dict[str, float]]]) -> list[str]:
@@ -672,7 +699,10 @@ def main(seconds: float = 60.0, day_hours: float = 0.0, day_speedup: float = 100
     for rate in (50.0, 400.0) if udp else ():
         results.append((f"{rate:.0f}, from nothing, UDP (a datagram a message)",
                         asyncio.run(measure(rate, seconds, udp=True))))
-    rows = table(results) + ["", *where_it_goes(50.0, seconds), "", *fixed_rows()]
+    parts: dict[str, float] = {}
+    floor: dict[str, float] = {}
+    rows = table(results) + ["", *where_it_goes(50.0, seconds, parts), "",
+                             *fixed_rows(floor=floor), "", budget_line(parts, floor)]
     print("\n".join(rows), flush=True)
     if beside_sitl:
         rows += ["", *sitl_rows(seconds)]
