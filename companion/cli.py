@@ -100,8 +100,9 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
                    help="σ of how much that bias moves between legs and turns "
                         f"(default {VERTICAL_DRIFT_DEG})")
     g.add_argument("--max-dropped-rotation-deg", type=_positive, default=0.05,
-                   help="drop the soft-iron rotation when it costs less heading than this, "
-                        "else write a custom orientation (default 0.05)")
+                   help="drop the soft-iron rotation when it lowers the vehicle's predicted "
+                        "heading error less than this, else write a custom orientation "
+                        "(default 0.05)")
     g.add_argument("--force-external", action="store_true",
                    help="an internal compass whose soft-iron rotation matters is made external "
                         "(COMPASS_EXTERNn = 2) so that a custom COMPASS_ORIENTn holds it exactly "

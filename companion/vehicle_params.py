@@ -9,10 +9,12 @@ Per compass two candidates (:mod:`companion.estimation.vehicle`):
 - *symmetric fit*: OFS and SCALE·DIA/ODI fitted directly to the heading the vehicle will show
   at the orientation it has now (no reboot).
 
-ArduPilot has two custom rotations: they go to the compasses where the rotation gains most
-vehicle heading (and more than ``max_dropped_rotation_deg``). Then the do-no-harm rule: the
-current calibration is judged on the same fit, and a compass whose new set is not better beyond
-the fit's uncertainty keeps its calibration (no parameter of it is proposed).
+ArduPilot has two custom rotations: they go to the compasses where the rotation lowers most the
+heading error the vehicle is predicted to show, (V3) with the fit's own σ (and by more than
+``max_dropped_rotation_deg``: a reboot is not asked for what the fit's noise hides). Then the
+do-no-harm rule: the current calibration is judged on the same fit, and a compass whose new set
+is not better beyond the fit's uncertainty keeps its calibration (no parameter of it is
+proposed).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ class VehicleOutcome:
     new: vehicle.VehicleError  # of the proposed parameters
     current: vehicle.VehicleError  # of the vehicle's parameters now, on the same fit
     proposed: dict[str, float] = field(default_factory=dict)  # even when kept (for the record)
-    rotation_gain_deg: float = 0.0  # vehicle heading a custom rotation gains over symmetric
+    rotation_gain_deg: float = 0.0  # (V3) a custom rotation gains over the symmetric fit
 
     @property
     def predicted_heading_error_deg(self) -> float:
@@ -57,7 +59,7 @@ class _Candidates:
     grid: vehicle.Grid
     written: PoissonModel  # the model written (_written_model)
     symmetric: ardupilot.ParamSolution
-    exact_gain_deg: float  # nan when no exact candidate is possible at all
+    exact_gain_deg: float  # (V3) gained over symmetric; nan when no exact candidate is possible
     offer: str | None = None  # what --force-external would give an internal compass
     offset_deg: float = 0.0  # the declination anomaly ArduPilot does not know (chart_offset_deg)
 
@@ -151,8 +153,8 @@ def choose(fits: list["CompassFit"], current: dict[str, float], settings: "Setti
         exact = _exact(cf, written, current, settings)
         sym_error = _error(cf, grid, {**current, **sym.params}, now, off)
         gain = float("nan") if exact is None else (
-            sym_error.written_deg
-            - _error(cf, grid, {**current, **exact.params}, now, off).written_deg)
+            sym_error.predicted_deg
+            - _error(cf, grid, {**current, **exact.params}, now, off).predicted_deg)
         offer = _external_offer(cf, grid, written, current, settings, sym_error, now, off)
         cands.append(_Candidates(cf, grid, written, sym, gain, offer, off))
     planned = dict(current)

@@ -200,6 +200,43 @@ def test_custom_rotations_go_where_they_gain_most(logs):
     assert slots == {101.0, 102.0}
 
 
+def slightly_rotated_scenario() -> sitl.Scenario:
+    """moderate_turn with compass 2's iron a pure rotation of 0.1° about the body's z axis."""
+    sc = sitl.load_scenario("moderate_turn")
+    a = np.radians(0.1)
+    f = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0],
+                  [0.0, 0.0, 1.0]]) - np.eye(3)
+    compasses = list(sc.compasses)
+    compasses[1] = dataclasses.replace(compasses[1], soft_iron_F=tuple(map(tuple, f.tolist())))
+    return dataclasses.replace(sc, compasses=tuple(compasses),
+                               description="moderate_turn, compass 2 rotated 0.1°")
+
+
+def test_a_rotation_the_fits_noise_hides_asks_no_reboot(logs):
+    """A custom orientation costs a reboot, and the compass no longer follows AHRS_ORIENTATION:
+    it is written when it lowers the heading error the vehicle is predicted to show, (V3) with
+    the fit's σ, by more than max_dropped_rotation_deg. Compass 2's iron turns it 0.1°. With a
+    perfect reference (σ about 0.02°) that is written; with an EKF's errors (σ about 0.2°) the
+    rotation would lower (V3) by 0.04° only, though it is 0.13° of the fitted model (the rule
+    on the model alone wrote it): the symmetric fit goes, no reboot. Either way the heading
+    the vehicle shows holds its prediction."""
+    bar_deg = Settings().max_dropped_rotation_deg
+    for perfect, settings in ((True, PERFECT_REFERENCE), (False, Settings())):
+        truth, tlog = logs(slightly_rotated_scenario(), perfect=perfect)
+        r = calibrate(read_log(tlog), settings).compasses[1]
+        v = r.vehicle
+        assert v.decision == "change", v
+        if perfect:
+            assert v.method == "custom rotation" and v.rotation_gain_deg > bar_deg, v
+            assert r.solution.needs_reboot
+        else:
+            assert v.method == "symmetric fit" and v.rotation_gain_deg < bar_deg, v
+            assert v.new.written_deg > bar_deg, v  # what the fitted model alone would gain
+            assert "COMPASS_ORIENT2" not in r.solution.params and not r.solution.needs_reboot
+        got = vehicle_rms(truth, r, {**truth["params"], **r.solution.params}, truncate=False)
+        assert got <= 2 * v.predicted_heading_error_deg + 0.03, (perfect, got, v)
+
+
 def exact_scenario() -> sitl.Scenario:
     """existing_calibration with compass 2's iron symmetric and its COMPASS_*2 already exact."""
     sc = sitl.load_scenario("existing_calibration")
