@@ -636,7 +636,7 @@ async def push_at_sea(scenario: str, backups: Path, speedup: float = 40.0) -> di
         try:
             result = await service.run(service.RunConfig(
                 endpoint=f"tcp:127.0.0.1:{srv.port}", push=True, reboot=True,
-                push_limit_deg=0.05, push_min_span_deg=359.0, solve_period_s=1.0,
+                push_min_span_deg=359.0, solve_period_s=1.0,  # the default push limit
                 backup_dir=backups, max_run_s=150.0,
                 stop_after=(State.VERIFIED, State.ROLLED_BACK)))
         finally:
@@ -661,24 +661,29 @@ async def push_at_sea(scenario: str, backups: Path, speedup: float = 40.0) -> di
             mine, truth, float(np.median(r.declination_deg)), **kw)))
     return {"state": result.state.value, "reference": cal.reference.yaw_source,
             "predicted": max(r.observability.predicted_heading_error_deg for r in cal.compasses),
+            "vehicle_predicted": [r.vehicle.predicted_heading_error_deg for r in cal.compasses],
             "vehicle": vehicle, "own": own, "sim_s": sim.elapsed_s, "wall_s": wall}
 
 
 def push_rows() -> list[str]:
     import tempfile
 
-    rows = ["Live push at sea (40× speed-up, push at ≤ 0.05° predicted after a full turn; "
+    rows = [f"Live push at sea (40× speed-up, push at ≤ {service.RunConfig.push_limit_deg}° "
+            "predicted (the default) after a full turn; "
             "scored on the truth after the reboot, independent headings and tilts seen; the "
             "vehicle turns true with its chart declination, the companion with the local "
             "one):", "",
-            "| scenario | reference | state | sim s at push | predicted ° | vehicle true heading "
-            "RMS after ° (c1 / c2) | companion true heading RMS ° | wall s |",
-            "|---|---|---|---|---|---|---|---|"]
+            "| scenario | reference | state | sim s at push | predicted ° | predicted on the "
+            "vehicle ° (c1 / c2) | vehicle true heading RMS after ° (c1 / c2) | companion true "
+            "heading RMS ° | wall s |",
+            "|---|---|---|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory() as d:
         for name in PUSH_SCENARIOS:
             r = asyncio.run(push_at_sea(name, Path(d) / name))
             rows.append(f"| {name} | {r['reference']} | {r['state']} | {r['sim_s']:.0f} | "
-                        f"{r['predicted']:.3f} | {' / '.join(f'{v:.3f}' for v in r['vehicle'])} | "
+                        f"{r['predicted']:.3f} | "
+                        f"{' / '.join(f'{v:.3f}' for v in r['vehicle_predicted'])} | "
+                        f"{' / '.join(f'{v:.3f}' for v in r['vehicle'])} | "
                         f"{' / '.join(f'{v:.3f}' for v in r['own'])} | {r['wall_s']:.0f} |")
     return rows
 

@@ -195,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--solve-period-s", type=_positive, default=5.0)
     run.add_argument("--push", action="store_true",
                      help="push the parameters once READY and below --push-limit-deg")
-    run.add_argument("--push-limit-deg", type=_positive, default=0.1,
-                     help="push only below this predicted heading error (default 0.1)")
+    run.add_argument("--push-limit-deg", type=_positive, default=0.5,
+                     help="push only below this predicted heading error on the vehicle "
+                          "(default 0.5)")
     run.add_argument("--push-min-span-deg", type=_positive, default=270.0,
                      help="and only once the headings seen span this much (default 270)")
     run.add_argument("--reboot", action="store_true",

@@ -25,11 +25,6 @@ class DemoConfig:
     seed: int
     timeout_s: float
     out_dir: Path
-    # the push waits for the turn (the headings seen span push_min_span_deg, a swing) and a
-    # predicted error the honest prediction reaches at moderate sea: it counts the
-    # reference's errors, and levels off near 0.16° here (0.03° was never reached)
-    push_limit_deg: float = 0.5
-    push_min_span_deg: float = 270.0
 
 
 async def _demo(cfg: DemoConfig) -> tuple[dict, dict, dict, str]:
@@ -45,9 +40,8 @@ async def _demo(cfg: DemoConfig) -> tuple[dict, dict, dict, str]:
         stop_sim = asyncio.Event()
         sim_task = asyncio.create_task(server.run(stop=stop_sim))
         try:
-            result = await service.run(service.RunConfig(
+            result = await service.run(service.RunConfig(  # the run's default push limits
                 endpoint=f"tcp:127.0.0.1:{server.port}", push=True, reboot=True,
-                push_limit_deg=cfg.push_limit_deg, push_min_span_deg=cfg.push_min_span_deg,
                 solve_period_s=2.0, state_dir=cfg.out_dir / "state",
                 backup_dir=cfg.out_dir / "backups", max_run_s=cfg.timeout_s,
                 stop_after=(State.VERIFIED, State.ROLLED_BACK, State.FAILED, State.REFUSED)))

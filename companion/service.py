@@ -66,7 +66,10 @@ class RunConfig:
     rate_hz: float = 20.0  # magnetometer and attitude streams requested
     solve_period_s: float = 5.0  # at most one solve this often, and only on new information
     push: bool = False
-    push_limit_deg: float = 0.1  # push only when the predicted error is below this
+    # push only when the predicted error on the vehicle is below this: a figure the honest
+    # prediction reaches at sea (it counts the reference's errors: near 0.16-0.2° in the
+    # built-in moderate sea, 0.28° on real SITL), and do no harm guards the rest
+    push_limit_deg: float = 0.5
     push_min_span_deg: float = 270.0  # ... and the headings seen span this much (a swing)
     reboot: bool = False
     nmea: str | None = None
