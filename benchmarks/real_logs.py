@@ -68,7 +68,8 @@ class Outcome:
     @property
     def motion_named(self) -> bool:
         return (self.exit_code == 3 and bool(MOTION_WORDS.search(self.why))
-                and "cannot be written" not in self.why)  # the vehicle's limit, not motion
+                and "cannot be written" not in self.why  # the vehicle's limit, not motion
+                and "check the compass" not in self.why)  # the compass's, not the motion's
 
     @property
     def good(self) -> bool:

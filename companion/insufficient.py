@@ -10,7 +10,8 @@ cannot even be made (too few samples, a yaw-free solve that does not converge), 
 not "unusable input" but "not enough motion" (exit 3): :class:`InsufficientMotion` names the
 compass, the fit's own reason, what was seen (samples, time, headings, roll and pitch) and the
 motion that would fix it, in the words of
-:func:`companion.estimation.observability.observability`.
+:func:`companion.estimation.observability.observability`; where no motion is missing, the
+compass to check.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimation.fit import FitError
-from companion.estimation.observability import _missing_motion, heading_span_deg
+from companion.estimation.observability import _motion_words, heading_span_deg
 from companion.sources import LogError
 
 T = TypeVar("T")
@@ -60,8 +61,12 @@ class InsufficientMotion(Insufficient, FitError):
 
 def describe(index: int, cause: str, t_s: Array, yaw_rad: Array, roll_rad: Array,
              pitch_rad: Array) -> InsufficientMotion:
-    """The refusal of compass ``index`` whose fit failed with ``cause`` on these samples."""
+    """The refusal of compass ``index`` whose fit failed with ``cause`` on these samples. Where
+    the headings and tilts seen are what a calibration needs (no motion is missing), the
+    motion is not blamed: the compass is to be checked (a real copter log: 359° of headings
+    over 20 minutes, roll and pitch ±10°, its field's strength 140-580 mG)."""
     n = len(t_s)
+    head = "not enough motion to calibrate"
     if n == 0:
         missing: tuple[str, ...] = ("needs magnetometer samples with attitude around them",)
         seen = "no aligned samples"
@@ -69,11 +74,20 @@ def describe(index: int, cause: str, t_s: Array, yaw_rad: Array, roll_rad: Array
         span = heading_span_deg(yaw_rad) if np.all(np.isfinite(yaw_rad)) else 0.0
         rr = tuple(float(x) for x in np.degrees(np.percentile(roll_rad, [2, 98])))
         pr = tuple(float(x) for x in np.degrees(np.percentile(pitch_rad, [2, 98])))
-        missing = _missing_motion(span, rr, pr, n)  # type: ignore[arg-type]
+        missing = _motion_words(span, rr, pr)  # type: ignore[arg-type]
+        if not missing:
+            head = "the fit failed on enough headings and tilts"
+            missing = (COMPASS_SUSPECT, f"or collect for longer ({n} samples so far)")
         seen = (f"{n} samples over {float(np.ptp(t_s)):.0f} s, headings span {span:.0f}°, "
                 f"roll {rr[0]:+.1f}..{rr[1]:+.1f}°, pitch {pr[0]:+.1f}..{pr[1]:+.1f}°")
-    return InsufficientMotion(index, f"compass {index}: not enough motion to calibrate "
-                              f"({cause}); seen: {seen}; {'; '.join(missing)}", missing)
+    return InsufficientMotion(index, f"compass {index}: {head} ({cause}); seen: {seen}; "
+                              f"{'; '.join(missing)}", missing)
+
+
+# what a failed fit on enough motion points to: a field no fixed iron makes
+COMPASS_SUSPECT = ("check the compass: such motion fits a compass with fixed iron, so its field "
+                   "may not follow the vehicle as one does (interference from motors or "
+                   "current, a faulty sensor, a wrong orientation)")
 
 
 def fitting(index: int, samples: Callable[[], tuple[Array, Array, Array, Array]],

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from companion import frames, geomag
+from companion import frames, geomag, insufficient
 from companion.estimation.fit import FitError, NormalEquations, fit_poisson
 from companion.estimation.observability import error_budget, heading_span_deg, observability
 from companion.model import PoissonModel
@@ -86,6 +86,24 @@ def test_roll_only_at_fixed_heading_is_insufficient_and_says_why():
     assert any("turn through at least 90°" in w for w in obs.missing_motion)
     assert any("pitch as well as roll" in w for w in obs.missing_motion)
     assert independent_rms_deg(fit.model) > 1.0  # and it really is bad
+
+
+def test_a_failed_fit_blames_the_motion_only_where_motion_is_missing():
+    """A fit that fails on a full turn with rolling and pitching is not sent back for more
+    motion: the compass is to be checked. On a quarter turn the turn is what is missing."""
+    cause = "the yaw-free solve did not converge to a usable model"
+    t = np.arange(6000) / 20.0
+    for yaw_span_deg, blamed in ((359.0, "compass"), (90.0, "motion")):
+        roll, pitch, yaw = motion(6000, 20, 10, 4, yaw_span_deg)
+        refusal = insufficient.describe(2, cause, t, yaw, roll, pitch)
+        text = str(refusal)
+        assert text.startswith("compass 2: ") and cause in text, text
+        if blamed == "compass":
+            assert "not enough motion" not in text and "check the compass" in text, text
+            assert refusal.missing[0] == insufficient.COMPASS_SUSPECT
+        else:
+            assert text.startswith("compass 2: not enough motion to calibrate"), text
+            assert "check the compass" not in text and "turn further" in text, text
 
 
 def test_two_axis_rolling_at_fixed_heading_is_enough():

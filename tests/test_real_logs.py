@@ -51,8 +51,20 @@ def test_every_refusal_is_one_line_with_a_reason(results):
 def test_exit_3_names_what_is_missing(results):
     vague = [(r.path, r.why) for r in results if r.exit_code == 3
              and not (r.motion_named or "--position" in r.why or "--date" in r.why
-                      or "cannot be written" in r.why)]
+                      or "cannot be written" in r.why or "check the compass" in r.why)]
     assert not vague
+
+
+def test_a_fit_failed_on_enough_motion_sends_the_user_to_the_compass(results):
+    """A copter's 20 minutes with 359° of headings and ±10° of roll and pitch, whose compass's
+    field strength wanders 140-580 mG: its yaw-free solve fails, and more motion would not
+    help (it once said "not enough motion ... collect for longer or in livelier sea")."""
+    r = next((r for r in results if r.path.endswith("pxf-copter-PXFv2.0b+Rpi.BIN")), None)
+    if r is None:
+        pytest.skip("erlerobot+logs/pxf-copter-PXFv2.0b+Rpi.BIN is not in the corpus")
+    assert r.exit_code == 3, r.why
+    assert "check the compass" in r.why and "not enough motion" not in r.why, r.why
+    assert "headings span 359°" in r.why, r.why
 
 
 def test_most_usable_logs_calibrate_or_name_the_motion(results):

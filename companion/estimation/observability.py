@@ -120,6 +120,15 @@ def observability(fit: PoissonFit, field_ned_mG: ArrayLike, heading_rad: ArrayLi
 
 def _missing_motion(span: float, roll_range: tuple[float, float],
                     pitch_range: tuple[float, float], n: int) -> tuple[str, ...]:
+    """The motion missing in words; where none is, more of it (``n`` samples so far)."""
+    return _motion_words(span, roll_range, pitch_range) or (
+        f"collect for longer or in livelier sea ({n} samples so far)",)
+
+
+def _motion_words(span: float, roll_range: tuple[float, float],
+                  pitch_range: tuple[float, float]) -> tuple[str, ...]:
+    """The turning and tilting missing from what was seen, in words: none when it is all
+    there."""
     roll_pp = roll_range[1] - roll_range[0]
     pitch_pp = pitch_range[1] - pitch_range[0]
     words = []
@@ -134,8 +143,6 @@ def _missing_motion(span: float, roll_range: tuple[float, float],
     if roll_pp < 3.0 and pitch_pp < 3.0:
         words.append(f"needs rolling or pitching of a few degrees: the vertical terms cannot be "
                      f"seen on a level hull (roll {roll_pp:.1f}°, pitch {pitch_pp:.1f}°)")
-    if not words:
-        words.append(f"collect for longer or in livelier sea ({n} samples so far)")
     return tuple(words)
 
 
