@@ -659,9 +659,16 @@ async def push_at_sea(scenario: str, backups: Path, speedup: float = 40.0) -> di
         mine = (lambda b, f=r.fit.model, t=ship: f.correct(t.distort(b)))
         own.append(evaluate.rms(evaluate.true_heading_error_deg(
             mine, truth, float(np.median(r.declination_deg)), **kw)))
+    # what was predicted for each: the vehicle's magnetic heading (V3, what the push limit is
+    # held to) and, with the σ of the declination it turns true with (the chart's, or the
+    # anomaly's estimate the written model takes in), its true heading; the companion's own
+    # true heading's
+    v3 = [r.vehicle.predicted_heading_error_deg for r in cal.compasses]
     return {"state": result.state.value, "reference": cal.reference.yaw_source,
-            "predicted": max(r.observability.predicted_heading_error_deg for r in cal.compasses),
-            "vehicle_predicted": [r.vehicle.predicted_heading_error_deg for r in cal.compasses],
+            "vehicle_predicted": v3,
+            "vehicle_true_predicted": [float(np.hypot(v, r.declination_sigma_deg))
+                                       for v, r in zip(v3, cal.compasses)],
+            "own_predicted": [r.true_heading_error_deg for r in cal.compasses],
             "vehicle": vehicle, "own": own, "sim_s": sim.elapsed_s, "wall_s": wall}
 
 
@@ -673,18 +680,21 @@ def push_rows() -> list[str]:
             "scored on the truth after the reboot, independent headings and tilts seen; the "
             "vehicle turns true with its chart declination, the companion with the local "
             "one):", "",
-            "| scenario | reference | state | sim s at push | predicted ° | predicted on the "
-            "vehicle ° (c1 / c2) | vehicle true heading RMS after ° (c1 / c2) | companion true "
-            "heading RMS ° | wall s |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "| scenario | reference | state | sim s at push | vehicle magnetic: predicted ° "
+            "(c1 / c2) | vehicle true: predicted / RMS after ° (c1; c2) | companion true: "
+            "predicted / RMS ° (c1; c2) | wall s |",
+            "|---|---|---|---|---|---|---|---|"]
+
+    def pairs(predicted: list[float], got: list[float]) -> str:
+        return "; ".join(f"{p:.3f} / {g:.3f}" for p, g in zip(predicted, got))
+
     with tempfile.TemporaryDirectory() as d:
         for name in PUSH_SCENARIOS:
             r = asyncio.run(push_at_sea(name, Path(d) / name))
             rows.append(f"| {name} | {r['reference']} | {r['state']} | {r['sim_s']:.0f} | "
-                        f"{r['predicted']:.3f} | "
                         f"{' / '.join(f'{v:.3f}' for v in r['vehicle_predicted'])} | "
-                        f"{' / '.join(f'{v:.3f}' for v in r['vehicle'])} | "
-                        f"{' / '.join(f'{v:.3f}' for v in r['own'])} | {r['wall_s']:.0f} |")
+                        f"{pairs(r['vehicle_true_predicted'], r['vehicle'])} | "
+                        f"{pairs(r['own_predicted'], r['own'])} | {r['wall_s']:.0f} |")
     return rows
 
 
