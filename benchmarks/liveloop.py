@@ -634,9 +634,9 @@ async def push_at_sea(scenario: str, backups: Path, speedup: float = 40.0) -> di
         stop = asyncio.Event()
         task = asyncio.create_task(srv.run(stop=stop))
         try:
-            result = await service.run(service.RunConfig(
+            result = await service.run(service.RunConfig(  # at the default push limit
                 endpoint=f"tcp:127.0.0.1:{srv.port}", push=True, reboot=True,
-                push_min_span_deg=359.0, solve_period_s=1.0,  # the default push limit
+                push_min_span_deg=359.0, solve_period_s=1.0,
                 backup_dir=backups, max_run_s=150.0,
                 stop_after=(State.VERIFIED, State.ROLLED_BACK)))
         finally:
