@@ -67,8 +67,9 @@ class RunConfig:
     solve_period_s: float = 5.0  # at most one solve this often, and only on new information
     push: bool = False
     # push only when the predicted error on the vehicle is below this: a figure the honest
-    # prediction reaches at sea (it counts the reference's errors: near 0.16-0.2° in the
-    # built-in moderate sea, 0.28° on real SITL), and do no harm guards the rest
+    # prediction reaches at sea (it counts the reference's errors: it levels off near
+    # 0.16-0.2° in the built-in moderate sea; real SITL pushed at 0.28-0.46°), and do no harm
+    # guards the rest
     push_limit_deg: float = 0.5
     push_min_span_deg: float = 270.0  # ... and the headings seen span this much (a swing)
     reboot: bool = False
